@@ -1,1 +1,48 @@
-//! rcp-geom
+//! Point-cloud geometry shared by the network, the classical estimator and the tools:
+//! farthest-point sampling, k-nearest neighbours (kiddo), 3-NN inverse-distance interpolation,
+//! weighted Kabsch and rigid point-to-point ICP.
+//!
+//! Everything here is plain Rust on `[f32; 3]` points and deterministic for a given input.
+
+mod icp;
+mod kabsch;
+mod neighbours;
+mod sampling;
+mod transform;
+
+pub use icp::{IcpParams, IcpResult, icp, icp_with_index};
+pub use kabsch::kabsch;
+pub use nalgebra;
+pub use neighbours::{KnnIndex, interpolate, three_nn_weights};
+pub use sampling::farthest_point_sampling;
+pub use transform::RigidTransform;
+
+/// Why a geometric computation could not produce an answer.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GeomError {
+    /// The computation needs at least `needed` points and got `got`.
+    #[error("too few points: {got} given, at least {needed} needed")]
+    TooFewPoints { got: usize, needed: usize },
+    /// The input has no unique answer (collinear points, zero total weight...).
+    #[error("degenerate input: {0}")]
+    Degenerate(String),
+    /// A matrix that should be a rigid motion is not one.
+    #[error("not a rigid transform: {0}")]
+    NotRigid(String),
+    /// Two inputs that must have the same length do not.
+    #[error("length mismatch: {what} has {got} entries, expected {expected}")]
+    LengthMismatch {
+        what: &'static str,
+        got: usize,
+        expected: usize,
+    },
+}
+
+/// Squared Euclidean distance between two points.
+#[inline]
+pub fn squared_distance(a: [f32; 3], b: [f32; 3]) -> f32 {
+    let dx = a[0] - b[0];
+    let dy = a[1] - b[1];
+    let dz = a[2] - b[2];
+    dx * dx + dy * dy + dz * dz
+}
