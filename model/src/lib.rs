@@ -1,1 +1,72 @@
-//! rcp-model
+//! rcp-model: the RCP scene-flow network (CVPR 2022) in candle, shared by the daemon, the trainer
+//! and the evaluator. No IPC and no files except weights.
+//!
+//! Structure (paper section 3, sizes of the authors' release, 711,736 trainable parameters):
+//! - [`net::FeatureExtraction`]: PointNet++ set_convs, full -> 1/2 -> 1/4 of the points. The
+//!   internal resolution is a fixed fraction of the input: 1/4 of the source (8192 -> 2048), with
+//!   the feature matching on 1/8, 1/16 and 1/32. Source and target counts may differ.
+//! - [`net::FeatureMatching`]: initial flow from a cosine kernel between 1/32 levels (10 m
+//!   support, learnable temperature) with [`RcpConfig::sinkhorn_iterations`] Sinkhorn steps,
+//!   refined to the 1/4 level: prediction 0.
+//! - per iteration: [`net::PointWiseOptimLayer`] (attention over the 6 nearest target points,
+//!   cost, soft closest-point step), [`net::GruReg`] (GRU with set_conv gates) and
+//!   [`net::FlowRegressor`], interpolated back to every source point.
+//!
+//! Deviations from the released code, on purpose: the N -> N set_convs are graph convolutions
+//! on the points in their own order (the release runs farthest-point sampling of N out of N,
+//! which only permutes the points and, as written, pairs features with the wrong positions);
+//! farthest-point sampling starts at the lexicographically smallest point instead of index 0 so
+//! that the output does not depend on the order of the target cloud; batch size is one pair.
+//!
+//! Tensors are channels-last (`[points, channels]`); 1x1 convolution weights are stored as
+//! `[out, in]` matrices under the released module names (`feature_extraction.sa1.mlp_convs.0.weight`).
+
+pub mod blocks;
+pub mod estimator;
+pub mod neighbors;
+pub mod net;
+pub mod ops;
+pub mod weights;
+
+pub use estimator::RcpFlowEstimator;
+pub use net::{MAX_ITERATIONS, MAX_POINTS, MIN_POINTS, SceneFlowNet};
+pub use weights::{
+    FORMAT_VERSION, ModelError, load_scene_flow, load_scene_flow_bytes, parameter_count,
+    save_weights, seeded_init, trainable_vars,
+};
+
+/// Hyper-parameters that are not weight shapes. `Default` = the released code.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RcpConfig {
+    /// Sinkhorn iterations of the initial feature matching. Default 0, as in the released code
+    /// (the kernel is only row-normalised); not yet re-chosen by validation here.
+    pub sinkhorn_iterations: usize,
+    /// Pairs of 1/32-level points farther apart than this (metres) never match. Default 10.
+    pub support_radius: f32,
+    /// Target neighbours of each warped source point in the point-wise optimisation. Default 6.
+    pub neighbourhood: usize,
+    /// Neighbours farther than this (metres) are replaced by the nearest one. Default 3.5.
+    pub neighbourhood_radius: f32,
+    /// Weight of the soft closest-point offset in the auxiliary flow. Default 0.1.
+    pub auxiliary_step: f64,
+}
+
+impl Default for RcpConfig {
+    fn default() -> Self {
+        Self {
+            sinkhorn_iterations: 0,
+            support_radius: 10.0,
+            neighbourhood: 6,
+            neighbourhood_radius: 3.5,
+            auxiliary_step: 0.1,
+        }
+    }
+}
+
+/// Train: batch statistics in the batch norms (and their running estimates updated);
+/// Eval: the running estimates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    Train,
+    Eval,
+}

@@ -1,0 +1,316 @@
+//! Generic building blocks: point-wise linear layers, batch normalisation over rows and the
+//! PointNet++ set_conv. All tensors are channels-last: `[points, channels]`.
+
+use crate::Mode;
+use crate::ops::{col_sum, gather_max, group_max};
+use candle_core::{DType, Result, Tensor, Var};
+use candle_nn::{Init, VarBuilder};
+use std::sync::Arc;
+
+/// A 1x1 convolution of the released code as a matrix: weight `[out, in]`, optional bias `[out]`.
+/// Initialised like PyTorch's default (uniform within ±1/sqrt(in)).
+#[derive(Clone, Debug)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self> {
+        let bound = 1.0 / (in_dim as f64).sqrt();
+        let init = Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
+        let bias = if bias {
+            Some(vb.get_with_hints(out_dim, "bias", init)?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn in_dim(&self) -> usize {
+        self.weight.dims()[1]
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.weight.dims()[0]
+    }
+
+    /// `x [R, in] -> [R, out]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.matmul(&self.weight.t()?)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+
+    /// Number of floating-point operations of `forward` on `rows` rows.
+    pub fn flops(&self, rows: usize) -> u64 {
+        2 * rows as u64 * self.in_dim() as u64 * self.out_dim() as u64
+    }
+}
+
+/// Batch normalisation over all rows of a `[R, C]` tensor (PyTorch's BatchNorm1d/2d semantics:
+/// biased variance to normalise, unbiased variance into the running estimate, momentum 0.1,
+/// eps 1e-5). Mode::Train uses the batch statistics and updates the running ones.
+#[derive(Clone, Debug)]
+pub struct BatchNorm {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Var,
+    running_var: Var,
+}
+
+const BN_EPS: f64 = 1e-5;
+const BN_MOMENTUM: f64 = 0.1;
+
+impl BatchNorm {
+    pub fn new(vb: VarBuilder, channels: usize) -> Result<Self> {
+        let weight = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
+        let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
+        let running_mean =
+            Var::from_tensor(&vb.get_with_hints(channels, "running_mean", Init::Const(0.0))?)?;
+        let running_var =
+            Var::from_tensor(&vb.get_with_hints(channels, "running_var", Init::Const(1.0))?)?;
+        Ok(Self {
+            weight,
+            bias,
+            running_mean,
+            running_var,
+        })
+    }
+
+    /// The affine map `y = x * scale + shift` this layer applies in Mode::Eval.
+    pub fn eval_scale_shift(&self) -> Result<(Tensor, Tensor)> {
+        let scale =
+            (self.weight.detach() * (self.running_var.as_tensor() + BN_EPS)?.sqrt()?.recip()?)?;
+        let shift = (self.bias.detach() - (self.running_mean.as_tensor() * &scale)?)?;
+        Ok((scale, shift))
+    }
+
+    pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        match mode {
+            Mode::Eval => {
+                let scale =
+                    (&self.weight * (self.running_var.as_tensor() + BN_EPS)?.sqrt()?.recip()?)?;
+                let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
+                x.broadcast_mul(&scale)?.broadcast_add(&shift)
+            }
+            Mode::Train => {
+                let r = x.dim(0)?;
+                let mean = (col_sum(x)? / r as f64)?; // [1, C]
+                let xc = x.broadcast_sub(&mean)?;
+                let var = (col_sum(&xc.sqr()?)? / r as f64)?;
+                let inv = (var.clone() + BN_EPS)?.sqrt()?.recip()?;
+                let scale = inv.broadcast_mul(&self.weight)?;
+                let y = xc.broadcast_mul(&scale)?.broadcast_add(&self.bias)?;
+                // Running estimates: outside the graph.
+                let unbiased = if r > 1 {
+                    r as f64 / (r as f64 - 1.0)
+                } else {
+                    1.0
+                };
+                let rm = ((self.running_mean.as_tensor() * (1.0 - BN_MOMENTUM))?
+                    + (mean.detach().squeeze(0)? * BN_MOMENTUM)?)?;
+                let rv = ((self.running_var.as_tensor() * (1.0 - BN_MOMENTUM))?
+                    + (var.detach().squeeze(0)? * (BN_MOMENTUM * unbiased))?)?;
+                self.running_mean.set(&rm)?;
+                self.running_var.set(&rv)?;
+                Ok(y)
+            }
+        }
+    }
+}
+
+/// Neighbour lists of a grouping: `m` centres with `k` neighbours each (flat `[m*k]` indices into
+/// the grouped cloud), kept both as a tensor (for `index_select`) and as a shared vector (for the
+/// fused ops).
+#[derive(Clone, Debug)]
+pub struct Group {
+    pub idx: Arc<Vec<u32>>,
+    pub idx_t: Tensor,
+    pub m: usize,
+    pub k: usize,
+}
+
+impl Group {
+    pub fn new(idx: Vec<u32>, k: usize) -> Result<Self> {
+        let m = if k == 0 { 0 } else { idx.len() / k };
+        let idx_t = Tensor::from_slice(&idx, idx.len(), &candle_core::Device::Cpu)?;
+        Ok(Self {
+            idx: Arc::new(idx),
+            idx_t,
+            m,
+            k,
+        })
+    }
+
+    /// The first `k` neighbours of each centre (lists are sorted nearest first).
+    pub fn prefix(&self, k: usize) -> Result<Self> {
+        let k = k.min(self.k);
+        Self::new(crate::neighbors::prefix(&self.idx, self.k, k), k)
+    }
+}
+
+/// PointNet++ set abstraction with kNN grouping (the paper's set_conv): for every centre c and
+/// each of its k neighbours j, a shared MLP on `[x_j - c, f_j]` (1x1 conv without bias,
+/// BatchNorm, ReLU), then the maximum over the neighbours. Without activation (`act = false`:
+/// the GRU gates) the MLP is a single linear layer with neither norm nor ReLU.
+///
+/// The first linear layer is applied per point before grouping:
+/// `W [x_j - c, f_j] = W [x_j, f_j] - W_xyz c`, so it costs N rows instead of M*k; the per-centre
+/// correction `W_xyz c` is subtracted from the gathered rows (exact, same outputs).
+#[derive(Clone, Debug)]
+pub struct SetConv {
+    convs: Vec<Linear>,
+    bns: Vec<BatchNorm>,
+    act: bool,
+}
+
+impl SetConv {
+    /// `in_features`: channels of the grouped features (the 3 relative coordinates come on top).
+    pub fn new(vb: VarBuilder, in_features: usize, mlp: &[usize], act: bool) -> Result<Self> {
+        assert!(!mlp.is_empty());
+        assert!(
+            act || mlp.len() == 1,
+            "a set_conv without activation has one layer"
+        );
+        let mut convs = Vec::new();
+        let mut bns = Vec::new();
+        let mut last = in_features + 3;
+        for (i, &out) in mlp.iter().enumerate() {
+            convs.push(Linear::new(vb.pp("mlp_convs").pp(i), last, out, false)?);
+            if act {
+                bns.push(BatchNorm::new(vb.pp("mlp_bns").pp(i), out)?);
+            }
+            last = out;
+        }
+        Ok(Self { convs, bns, act })
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.convs.last().map(|c| c.out_dim()).unwrap_or(0)
+    }
+
+    /// `xyz [N, 3]` and `feats [N, C]` of the grouped cloud, `centres [M, 3]`, neighbour lists
+    /// into the grouped cloud. Returns `[M, out]`.
+    pub fn forward(
+        &self,
+        xyz: &Tensor,
+        feats: &Tensor,
+        centres: &Tensor,
+        group: &Group,
+        mode: Mode,
+    ) -> Result<Tensor> {
+        let first = &self.convs[0];
+        let w = first.weight();
+        let w_xyz = w.narrow(1, 0, 3)?;
+        let w_f = w.narrow(1, 3, w.dim(1)? - 3)?;
+        // per point: W_xyz x_j + W_f f_j
+        let per_point = (xyz.matmul(&w_xyz.t()?)? + feats.matmul(&w_f.t()?)?)?;
+        let correction = centres.matmul(&w_xyz.t()?)?; // [M, C1]
+        let (m, k) = (group.m, group.k);
+        if !self.act {
+            // max_j (P_j - corr) = max_j P_j - corr: gather and max fused, no K copies.
+            return gather_max(&per_point, &group.idx, k)?.sub(&correction);
+        }
+        let c1 = first.out_dim();
+        let grouped = per_point
+            .index_select(&group.idx_t, 0)?
+            .reshape((m, k, c1))?
+            .broadcast_sub(&correction.unsqueeze(1)?)?
+            .reshape((m * k, c1))?;
+        let mut x = self.bns[0].forward(&grouped, mode)?.relu()?;
+        for (conv, bn) in self.convs.iter().zip(&self.bns).skip(1) {
+            x = bn.forward(&conv.forward(&x)?, mode)?.relu()?;
+        }
+        group_max(&x, k)
+    }
+
+    /// Floating-point operations of the linear layers of one forward (n points, m centres, k).
+    pub fn flops(&self, n: usize, m: usize, k: usize) -> u64 {
+        let mut f = self.convs[0].flops(n) + 2 * m as u64 * 3 * self.convs[0].out_dim() as u64;
+        for c in &self.convs[1..] {
+            f += c.flops(m * k);
+        }
+        f
+    }
+}
+
+/// Two point-wise linear layers with a ReLU between them (positional encoding, query/key net,
+/// curvature encoder of the point-wise optimisation; the flow head's FC). Names `0` and `2`
+/// follow the released `nn.Sequential`.
+#[derive(Clone, Debug)]
+pub struct Mlp2 {
+    l0: Linear,
+    l2: Linear,
+}
+
+impl Mlp2 {
+    pub fn new(vb: VarBuilder, dims: [usize; 3]) -> Result<Self> {
+        Ok(Self {
+            l0: Linear::new(vb.pp("0"), dims[0], dims[1], true)?,
+            l2: Linear::new(vb.pp("2"), dims[1], dims[2], true)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.l2.forward(&self.l0.forward(x)?.relu()?)
+    }
+
+    pub fn flops(&self, rows: usize) -> u64 {
+        self.l0.flops(rows) + self.l2.flops(rows)
+    }
+}
+
+/// Makes a `[N, 3]` tensor of `dtype` from points.
+pub fn points_tensor(points: &[[f32; 3]], dtype: DType) -> Result<Tensor> {
+    let flat: Vec<f32> = points.iter().flat_map(|p| p.iter().copied()).collect();
+    Tensor::from_vec(flat, (points.len(), 3), &candle_core::Device::Cpu)?.to_dtype(dtype)
+}
+
+/// Reads a `[N, 3]` tensor back into points (f32).
+pub fn tensor_points(t: &Tensor) -> Result<Vec<[f32; 3]>> {
+    let v = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
+/// 3-NN interpolation as a graph op: `values [S, C]`, weights `[Q*3]` -> `[Q, C]`.
+#[derive(Clone, Debug)]
+pub struct Interp {
+    idx_t: Tensor,
+    w: Tensor,
+    q: usize,
+}
+
+impl Interp {
+    pub fn new(known: &[[f32; 3]], queries: &[[f32; 3]], dtype: DType) -> Result<Self> {
+        let (idx, w) = crate::neighbors::three_nn_weights(known, queries);
+        let n = idx.len();
+        let idx_t = Tensor::from_vec(idx, n, &candle_core::Device::Cpu)?;
+        let w = Tensor::from_vec(w, (queries.len(), 3, 1), &candle_core::Device::Cpu)?
+            .to_dtype(dtype)?;
+        Ok(Self {
+            idx_t,
+            w,
+            q: queries.len(),
+        })
+    }
+
+    pub fn forward(&self, values: &Tensor) -> Result<Tensor> {
+        let c = values.dim(1)?;
+        values
+            .index_select(&self.idx_t, 0)?
+            .reshape((self.q, 3, c))?
+            .broadcast_mul(&self.w)?
+            .sum(1)
+    }
+}
