@@ -1,1 +1,10 @@
-//! rcp-service
+//! rcp-service: the `rcpd` daemon as a library (the binary is a thin clap layer over
+//! [`daemon::run`], so tests and other tools can start a daemon in-process too).
+//!
+//! - [`estimator`]: the [`estimator::Estimator`] trait and the `--estimator` registry.
+//! - [`icp`]: the classical rigid ICP estimator.
+//! - [`daemon`]: receive loop, bounded work queue, workers, stats.
+
+pub mod daemon;
+pub mod estimator;
+pub mod icp;

@@ -1,0 +1,548 @@
+//! The daemon: one receive loop and a pool of workers.
+//!
+//! The receive loop takes every request off the iceoryx2 server, checks its header (O(1)) and
+//! answers the cheap tasks (info, stats, any refusal) itself, so a ping is never stuck behind a
+//! slow estimate. Flow and pose requests go to the workers through a bounded queue; when it is
+//! full the request is refused with `Overloaded` at once.
+//!
+//! With the thread-safe iceoryx2 flavour an `ActiveRequest` is `Send`, so the queue carries the
+//! request itself: the worker reads the points where the client wrote them and writes the flow
+//! into the loaned response. No point buffer is copied on the daemon side.
+
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::server::Server;
+use iceoryx2::prelude::*;
+use rcp_proto::layout::{self, Ipc, ServiceSettings};
+use rcp_proto::{
+    ErrorCode, Limits, ProtoError, RequestHeader, RequestShape, ResponseHeader, ServiceInfo,
+    ServiceStats, StageTimings, Task,
+};
+use tracing::{debug, info, info_span, warn};
+
+use crate::estimator::{self, Estimator, EstimatorKind, EstimatorOptions};
+
+type Request = ActiveRequest<Ipc, [f32], RequestHeader, [f32], ResponseHeader>;
+type RcpServer = Server<Ipc, [f32], RequestHeader, [f32], ResponseHeader>;
+
+/// Everything `rcpd` can be told (the clap layer in main.rs fills it).
+#[derive(Debug, Clone)]
+pub struct DaemonConfig {
+    pub service: String,
+    pub estimator: EstimatorKind,
+    pub estimator_options: EstimatorOptions,
+    pub max_points: u32,
+    pub workers: usize,
+    pub queue_capacity: usize,
+    pub max_clients: usize,
+    pub max_in_flight_per_client: usize,
+    /// Busy-poll this long after the last request before blocking on the wake-up event.
+    pub spin: Duration,
+    /// How often dead clients' resources are reclaimed.
+    pub cleanup_interval: Duration,
+}
+
+/// Why the daemon could not start or had to stop.
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    #[error("invalid setting: {0}")]
+    Setting(String),
+    #[error("iceoryx2: {0}")]
+    Transport(String),
+    #[error(transparent)]
+    Estimator(#[from] estimator::BuildError),
+}
+
+/// Counters behind the `stats` task.
+#[derive(Default)]
+struct Counters {
+    served_ok: AtomicU64,
+    errors: [AtomicU64; rcp_proto::ERROR_SLOTS],
+    queue_depth: AtomicU32,
+    busy_workers: AtomicU32,
+}
+
+impl Counters {
+    fn count(&self, status: u32) {
+        if status == ErrorCode::Ok as u32 {
+            self.served_ok.fetch_add(1, Ordering::Relaxed);
+        } else if let Some(slot) = self.errors.get(status as usize) {
+            slot.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// A heavy request on its way to a worker.
+struct Job {
+    request: Request,
+    shape: RequestShape,
+    received: Instant,
+}
+
+/// State shared by the receive loop and the workers.
+struct Shared {
+    estimator: Arc<dyn Estimator>,
+    counters: Counters,
+    info: ServiceInfo,
+    started: Instant,
+}
+
+/// Runs the daemon until `stop` becomes true (rcpd wires it to SIGTERM/SIGINT).
+/// `on_ready` is called once the service is open and the estimator warmed up.
+pub fn run(
+    config: &DaemonConfig,
+    stop: Arc<AtomicBool>,
+    on_ready: impl FnOnce(&ServiceInfo),
+) -> Result<(), DaemonError> {
+    validate(config)?;
+    let settings = ServiceSettings {
+        max_clients: config.max_clients,
+        max_in_flight_per_client: config.max_in_flight_per_client,
+        workers: config.workers,
+    };
+    let node = NodeBuilder::new()
+        .name(&NodeName::new("rcpd").map_err(|e| DaemonError::Transport(format!("{e:?}")))?)
+        // rcpd installs its own SIGTERM/SIGINT flag (signal-hook): the loop polls it.
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| DaemonError::Transport(format!("cannot create node: {e:?}")))?;
+    let service = layout::create_service(&node, &config.service, &settings)
+        .map_err(DaemonError::Transport)?;
+    let server = service
+        .server_builder()
+        // Flow is the largest response (max_points x 3 floats); sized once, no growth.
+        .initial_max_slice_len(config.max_points as usize * 3)
+        .allocation_strategy(AllocationStrategy::Static)
+        .max_loaned_responses_per_request(1)
+        .create()
+        .map_err(|e| {
+            DaemonError::Transport(format!(
+                "cannot create the server of {:?} (another rcpd serving it?): {e:?}",
+                config.service
+            ))
+        })?;
+    let wakeups = layout::create_daemon_wakeups(&node, &config.service, &settings)
+        .map_err(DaemonError::Transport)?;
+    let make_notifier = || -> Result<Notifier<Ipc>, DaemonError> {
+        wakeups
+            .replies
+            .notifier_builder()
+            .create()
+            .map_err(|e| DaemonError::Transport(format!("cannot create reply notifier: {e:?}")))
+    };
+
+    let estimator = estimator::build(config.estimator, &config.estimator_options)?;
+    let (warmed, warm_time) = estimator::timed(|| estimator.warm_up());
+    warmed.map_err(|e| DaemonError::Estimator(estimator::BuildError::WarmUp(e)))?;
+
+    let info = ServiceInfo {
+        daemon_version: rcp_proto::fixed_str(env!("CARGO_PKG_VERSION")),
+        estimator: rcp_proto::fixed_str(estimator.name()),
+        max_points: config.max_points,
+        max_iterations: rcp_proto::MAX_ITERATIONS as u32,
+        default_flow_iterations: rcp_proto::DEFAULT_FLOW_ITERATIONS as u32,
+        workers: config.workers as u32,
+        queue_capacity: config.queue_capacity as u32,
+        max_clients: config.max_clients as u32,
+        max_in_flight_per_client: config.max_in_flight_per_client as u32,
+        spin_us: config.spin.as_micros() as u32,
+    };
+    let shared = Arc::new(Shared {
+        estimator,
+        counters: Counters::default(),
+        info,
+        started: Instant::now(),
+    });
+
+    let (queue, jobs) = sync_channel::<Job>(config.queue_capacity);
+    let jobs = Arc::new(Mutex::new(jobs));
+    let mut workers: Vec<JoinHandle<()>> = Vec::with_capacity(config.workers);
+    for index in 0..config.workers {
+        let notifier = make_notifier()?;
+        let jobs = Arc::clone(&jobs);
+        let shared = Arc::clone(&shared);
+        workers.push(
+            std::thread::Builder::new()
+                .name(format!("rcpd-worker-{index}"))
+                .spawn(move || worker(&jobs, &shared, &notifier))
+                .map_err(|e| DaemonError::Setting(format!("cannot spawn worker: {e}")))?,
+        );
+    }
+    let loop_notifier = make_notifier()?;
+
+    debug!(
+        warm_up_ms = warm_time.as_secs_f64() * 1e3,
+        "estimator warmed up"
+    );
+    on_ready(&shared.info);
+
+    let limits = Limits {
+        max_points: config.max_points,
+    };
+    let result = receive_loop(
+        config,
+        &node,
+        &service,
+        &server,
+        &wakeups.requests,
+        &loop_notifier,
+        &queue,
+        &shared,
+        &limits,
+        &stop,
+    );
+
+    // Close the queue: workers finish what was accepted, then exit.
+    drop(queue);
+    for w in workers {
+        let _ = w.join();
+    }
+    info!(
+        served_ok = shared.counters.served_ok.load(Ordering::Relaxed),
+        "rcpd stopped"
+    );
+    result
+}
+
+fn validate(config: &DaemonConfig) -> Result<(), DaemonError> {
+    let bad = |msg: String| Err(DaemonError::Setting(msg));
+    if config.max_points == 0 || config.max_points > rcp_proto::HARD_MAX_POINTS {
+        return bad(format!(
+            "--max-points {} is out of range 1..={}",
+            config.max_points,
+            rcp_proto::HARD_MAX_POINTS
+        ));
+    }
+    if !(1..=64).contains(&config.workers) {
+        return bad(format!(
+            "--workers {} is out of range 1..=64",
+            config.workers
+        ));
+    }
+    if !(1..=4096).contains(&config.queue_capacity) {
+        return bad(format!(
+            "--queue {} is out of range 1..=4096",
+            config.queue_capacity
+        ));
+    }
+    if !(1..=256).contains(&config.max_clients) {
+        return bad(format!(
+            "--max-clients {} is out of range 1..=256",
+            config.max_clients
+        ));
+    }
+    if !(1..=16).contains(&config.max_in_flight_per_client) {
+        return bad(format!(
+            "--max-in-flight {} is out of range 1..=16",
+            config.max_in_flight_per_client
+        ));
+    }
+    if config.service.is_empty() {
+        return bad("--service must not be empty".into());
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn receive_loop(
+    config: &DaemonConfig,
+    node: &Node<Ipc>,
+    service: &layout::RcpService,
+    server: &RcpServer,
+    wakeup: &iceoryx2::port::listener::Listener<Ipc>,
+    notifier: &Notifier<Ipc>,
+    queue: &SyncSender<Job>,
+    shared: &Shared,
+    limits: &Limits,
+    stop: &AtomicBool,
+) -> Result<(), DaemonError> {
+    const TICK: Duration = Duration::from_millis(100);
+    let mut last_request = Instant::now();
+    let mut last_cleanup = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        let mut got = false;
+        loop {
+            match server.receive() {
+                Ok(Some(request)) => {
+                    got = true;
+                    dispatch(request, service, notifier, queue, shared, limits);
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    warn!(error = ?e, "receive failed");
+                    break;
+                }
+            }
+        }
+        let now = Instant::now();
+        if got {
+            last_request = now;
+            continue;
+        }
+        if now.duration_since(last_cleanup) >= config.cleanup_interval {
+            let state = node.try_cleanup_dead_nodes();
+            if state.cleanups > 0 || state.failed_cleanups > 0 {
+                info!(
+                    cleaned = state.cleanups,
+                    failed = state.failed_cleanups,
+                    "reclaimed resources of dead processes"
+                );
+            }
+            last_cleanup = now;
+        }
+        if now.duration_since(last_request) < config.spin {
+            std::hint::spin_loop();
+            continue;
+        }
+        // Block until a client pokes us (or the tick passes for cleanup / shutdown checks).
+        // A notification sent between the receive above and this wait stays pending in the
+        // listener, so no request is missed.
+        match wakeup.timed_wait(|_| {}, TICK) {
+            Ok(_) => {}
+            // A signal (SIGTERM, SIGINT) interrupts the wait; the loop condition handles it.
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
+            Err(e) => {
+                warn!(error = ?e, "wake-up wait failed");
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+    }
+    info!("termination requested, stopping");
+    Ok(())
+}
+
+/// Header check and routing for one request, on the receive loop.
+fn dispatch(
+    request: Request,
+    service: &layout::RcpService,
+    notifier: &Notifier<Ipc>,
+    queue: &SyncSender<Job>,
+    shared: &Shared,
+    limits: &Limits,
+) {
+    let received = Instant::now();
+    let header = *request.user_header();
+    let shape = match rcp_proto::check_request(&header, request.payload().len(), limits) {
+        Ok(shape) => shape,
+        Err(error) => {
+            let _span = info_span!("request", id = header.request_id, task = header.task).entered();
+            reply_error(&request, &header, &error, received, notifier, shared);
+            return;
+        }
+    };
+    match shape.task {
+        Task::Info | Task::Stats => {
+            let _span =
+                info_span!("request", id = header.request_id, task = shape.task.name()).entered();
+            let mut response = ResponseHeader::answering(&header);
+            response.info = shared.info;
+            if shape.task == Task::Stats {
+                response.stats = stats(shared, service);
+            }
+            response.timings.total_us = micros(received.elapsed());
+            send_header_only(&request, response, notifier, shared);
+            debug!(total_us = response.timings.total_us, "served");
+        }
+        Task::Flow | Task::Pose => {
+            shared.counters.queue_depth.fetch_add(1, Ordering::Relaxed);
+            let job = Job {
+                request,
+                shape,
+                received,
+            };
+            match queue.try_send(job) {
+                Ok(()) => {}
+                Err(TrySendError::Full(job)) | Err(TrySendError::Disconnected(job)) => {
+                    shared.counters.queue_depth.fetch_sub(1, Ordering::Relaxed);
+                    let _span =
+                        info_span!("request", id = header.request_id, task = shape.task.name())
+                            .entered();
+                    let error = ProtoError::new(
+                        ErrorCode::Overloaded,
+                        format!(
+                            "all {} workers busy and the queue of {} is full; retry later",
+                            shared.info.workers, shared.info.queue_capacity
+                        ),
+                    );
+                    reply_error(&job.request, &header, &error, received, notifier, shared);
+                }
+            }
+        }
+    }
+}
+
+fn stats(shared: &Shared, service: &layout::RcpService) -> ServiceStats {
+    let c = &shared.counters;
+    let mut errors_by_code = [0u64; rcp_proto::ERROR_SLOTS];
+    for (slot, counter) in errors_by_code.iter_mut().zip(&c.errors) {
+        *slot = counter.load(Ordering::Relaxed);
+    }
+    ServiceStats {
+        uptime_ms: shared.started.elapsed().as_millis() as u64,
+        served_ok: c.served_ok.load(Ordering::Relaxed),
+        errors_by_code,
+        queue_depth: c.queue_depth.load(Ordering::Relaxed),
+        busy_workers: c.busy_workers.load(Ordering::Relaxed),
+        clients: service.dynamic_config().number_of_clients() as u32,
+        _reserved: 0,
+    }
+}
+
+fn worker(jobs: &Mutex<Receiver<Job>>, shared: &Shared, notifier: &Notifier<Ipc>) {
+    loop {
+        // The lock is held only while waiting for the next job, not while serving it.
+        let job = match jobs.lock() {
+            Ok(receiver) => receiver.recv(),
+            Err(_) => return,
+        };
+        let Ok(job) = job else { return };
+        shared.counters.queue_depth.fetch_sub(1, Ordering::Relaxed);
+        shared.counters.busy_workers.fetch_add(1, Ordering::Relaxed);
+        serve(job, shared, notifier);
+        shared.counters.busy_workers.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// Runs the estimator on one flow/pose request and sends the answer.
+fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>) {
+    let Job {
+        request,
+        shape,
+        received,
+    } = job;
+    let header = *request.user_header();
+    let span = info_span!("request", id = header.request_id, task = shape.task.name());
+    let _span = span.entered();
+    let queue_wait = received.elapsed();
+    let mut timings = StageTimings {
+        queue_wait_us: micros(queue_wait),
+        ..Default::default()
+    };
+
+    // Points are read where the client wrote them.
+    let check_start = Instant::now();
+    let (source, target) = rcp_proto::split_clouds(&shape, request.payload());
+    if let Err(error) = rcp_proto::check_clouds(source, target) {
+        reply_error(&request, &header, &error, received, notifier, shared);
+        return;
+    }
+    let check = check_start.elapsed();
+
+    let mut response = ResponseHeader::answering(&header);
+    let loan = match request.loan_slice_uninit(shape.response_floats()) {
+        Ok(loan) => loan,
+        Err(e) => {
+            let error = ProtoError::new(
+                ErrorCode::Internal,
+                format!(
+                    "cannot loan a response of {} floats: {e:?}",
+                    shape.response_floats()
+                ),
+            );
+            reply_error(&request, &header, &error, received, notifier, shared);
+            return;
+        }
+    };
+    // Flow is written by the estimator straight into the response; zero it first so the
+    // estimator gets an ordinary `&mut [[f32; 3]]` (a memset, far cheaper than a copy).
+    let mut loan = loan.write_from_fn(|_| 0.0f32);
+    let result = match shape.task {
+        Task::Flow => {
+            let (out, _) = loan.payload_mut().as_chunks_mut::<3>();
+            shared.estimator.flow(source, target, shape.iterations, out)
+        }
+        _ => shared.estimator.pose(source, target, shape.iterations),
+    };
+    let estimate = match result {
+        Ok(e) => e,
+        Err(e) => {
+            drop(loan);
+            let error = ProtoError::new(ErrorCode::EstimatorFailed, e.0);
+            reply_error(&request, &header, &error, received, notifier, shared);
+            return;
+        }
+    };
+    if let Some(t) = estimate.transform {
+        response.rotation_wxyz = t.quaternion_wxyz();
+        response.translation = [t.translation.x, t.translation.y, t.translation.z];
+    }
+    response.iterations = estimate.iterations;
+    response.residual = estimate.residual.unwrap_or(-1.0);
+    response.flow_rows = if shape.task == Task::Flow {
+        shape.source_points as u32
+    } else {
+        0
+    };
+    timings.preprocess_us = micros(check + estimate.preprocess);
+    timings.model_us = micros(estimate.model);
+    timings.total_us = micros(received.elapsed());
+    response.timings = timings;
+    *loan.user_header_mut() = response;
+    match loan.send() {
+        Ok(()) => {
+            shared.counters.count(ErrorCode::Ok as u32);
+            layout::notify_client(notifier, header.reply_token);
+            debug!(
+                queue_us = timings.queue_wait_us,
+                preprocess_us = timings.preprocess_us,
+                model_us = timings.model_us,
+                total_us = timings.total_us,
+                source = shape.source_points,
+                target = shape.target_points,
+                iterations = estimate.iterations,
+                "served"
+            );
+        }
+        Err(e) => warn!(error = ?e, "sending the response failed (client gone?)"),
+    }
+}
+
+/// Sends a header-only response carrying `error`; logs it with the request's span.
+fn reply_error(
+    request: &Request,
+    header: &RequestHeader,
+    error: &ProtoError,
+    received: Instant,
+    notifier: &Notifier<Ipc>,
+    shared: &Shared,
+) {
+    let mut response = ResponseHeader::answering(header);
+    response.set_error(error);
+    response.timings.total_us = micros(received.elapsed());
+    info!(code = error.code.name(), detail = %error.detail, "refused");
+    send_header_only(request, response, notifier, shared);
+}
+
+fn send_header_only(
+    request: &Request,
+    response: ResponseHeader,
+    notifier: &Notifier<Ipc>,
+    shared: &Shared,
+) {
+    let sent = match request.loan_slice_uninit(0) {
+        Ok(loan) => {
+            let mut loan = loan.write_from_fn(|_| 0.0f32);
+            *loan.user_header_mut() = response;
+            loan.send()
+                .map_err(|e| format!("send failed (client gone?): {e:?}"))
+        }
+        Err(e) => Err(format!("cannot loan a response: {e:?}")),
+    };
+    match sent {
+        Ok(()) => {
+            shared.counters.count(response.status);
+            layout::notify_client(notifier, request.user_header().reply_token);
+        }
+        Err(e) => warn!(error = %e, "cannot answer request"),
+    }
+}
+
+fn micros(d: Duration) -> u32 {
+    d.as_micros().min(u32::MAX as u128) as u32
+}

@@ -1,0 +1,139 @@
+//! The seam between the transport and the maths: every motion estimator the daemon can serve
+//! implements [`Estimator`], and [`build`] is the one place that maps `--estimator` to an
+//! implementation. Adding one = a file with the implementation plus one arm in [`build`].
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use rcp_geom::RigidTransform;
+
+/// What an estimator reports besides its main output.
+#[derive(Debug, Clone, Copy)]
+pub struct Estimate {
+    /// Rigid motion source -> target. Pose requests need it; flow estimators that find one
+    /// (ICP does) report it too so the response header carries it.
+    pub transform: Option<RigidTransform>,
+    /// Iterations actually run.
+    pub iterations: u32,
+    /// Fit residual in metres, if the estimator has one.
+    pub residual: Option<f64>,
+    /// Time spent preparing the inputs (index building, sampling, tensor creation).
+    pub preprocess: Duration,
+    /// Time spent in the estimator proper.
+    pub model: Duration,
+}
+
+/// An estimator could not answer for this input; the message names the reason.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct EstimatorError(pub String);
+
+/// A motion estimator shared by all worker threads (hence `Send + Sync`, `&self`).
+///
+/// Inputs are validated before they get here: both clouds non-empty, finite, within the
+/// daemon's point limit, iterations within `0..=rcp_proto::MAX_ITERATIONS`.
+pub trait Estimator: Send + Sync {
+    /// Short name reported by `rcpctl ping` and in the ready line (`icp`, `rcp`).
+    fn name(&self) -> &'static str;
+
+    /// Scene flow: writes one vector per source point into `out` (`out.len() == source.len()`),
+    /// which is the response buffer in shared memory.
+    fn flow(
+        &self,
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        iterations: u16,
+        out: &mut [[f32; 3]],
+    ) -> Result<Estimate, EstimatorError>;
+
+    /// Rigid pose: the returned estimate's `transform` must be `Some`.
+    fn pose(
+        &self,
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        iterations: u16,
+    ) -> Result<Estimate, EstimatorError>;
+
+    /// Runs once before the daemon reports ready, so the first request does not pay for lazy
+    /// initialisation (thread pools, allocator growth, kernel selection).
+    fn warm_up(&self) -> Result<(), EstimatorError> {
+        let (source, target) = warm_up_pair(2048);
+        let mut out = vec![[0.0f32; 3]; source.len()];
+        self.flow(
+            &source,
+            &target,
+            rcp_proto::DEFAULT_FLOW_ITERATIONS,
+            &mut out,
+        )?;
+        self.pose(&source, &target, rcp_proto::DEFAULT_FLOW_ITERATIONS)?;
+        Ok(())
+    }
+}
+
+/// A deterministic synthetic pair (a bumpy sphere and a slightly moved copy) for warm-up.
+pub fn warm_up_pair(n: usize) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    let source: Vec<[f32; 3]> = (0..n)
+        .map(|i| {
+            let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+            let r = (1.0 - y * y).sqrt();
+            let theta = golden * i as f32;
+            let bump = 1.0 + 0.2 * (3.0 * theta).sin() * y;
+            [r * theta.cos() * bump, y * bump, r * theta.sin() * bump]
+        })
+        .collect();
+    let target = source
+        .iter()
+        .map(|p| [p[0] + 0.05, p[1] - 0.02, p[2] + 0.03])
+        .collect();
+    (source, target)
+}
+
+/// `--estimator` choices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EstimatorKind {
+    /// The RCP network (needs trained weights).
+    Rcp,
+    /// Rigid point-to-point ICP; flow = the rigid motion applied to every source point.
+    Icp,
+}
+
+/// Everything an estimator may need from the command line.
+#[derive(Debug, Clone)]
+pub struct EstimatorOptions {
+    pub weights: Option<PathBuf>,
+    pub icp: crate::icp::IcpSettings,
+}
+
+/// Why no estimator could be built.
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    #[error(
+        "the rcp estimator is not available in this build (no trained weights{}); start rcpd with --estimator icp",
+        .weights.as_ref().map(|p| format!(", --weights {}", p.display())).unwrap_or_default()
+    )]
+    RcpUnavailable { weights: Option<PathBuf> },
+    #[error("estimator warm-up failed: {0}")]
+    WarmUp(EstimatorError),
+}
+
+/// Builds the estimator `kind`. The registration point for new estimators.
+pub fn build(
+    kind: EstimatorKind,
+    options: &EstimatorOptions,
+) -> Result<Arc<dyn Estimator>, BuildError> {
+    match kind {
+        EstimatorKind::Icp => Ok(Arc::new(crate::icp::IcpEstimator::new(options.icp))),
+        EstimatorKind::Rcp => Err(BuildError::RcpUnavailable {
+            weights: options.weights.clone(),
+        }),
+    }
+}
+
+/// Times a closure.
+pub(crate) fn timed<T>(f: impl FnOnce() -> T) -> (T, Duration) {
+    let start = Instant::now();
+    let value = f();
+    (value, start.elapsed())
+}

@@ -1,0 +1,143 @@
+//! rcpd: serves scene flow and rigid pose to processes on this host over iceoryx2 shared memory.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use clap::Parser;
+use rcp_service::daemon::{self, DaemonConfig};
+use rcp_service::estimator::{EstimatorKind, EstimatorOptions};
+use rcp_service::icp::IcpSettings;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LogFormat {
+    Pretty,
+    Json,
+}
+
+/// Motion-estimation daemon: clients send two point clouds through shared memory and get the
+/// scene flow or the rigid pose back.
+#[derive(Debug, Parser)]
+#[command(name = "rcpd", version)]
+struct Args {
+    /// iceoryx2 service name clients connect to.
+    #[arg(long, default_value = "rcp")]
+    service: String,
+    /// Estimator to serve.
+    #[arg(long, value_enum, default_value_t = EstimatorKind::Icp)]
+    estimator: EstimatorKind,
+    /// Trained RCP weights (safetensors) for `--estimator rcp`.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Largest cloud (points, each of source and target) a request may carry. Sets the size of
+    /// the preallocated reply memory: max_clients * 2 * max_in_flight * 3 * N * 12 bytes.
+    #[arg(long, default_value_t = rcp_proto::DEFAULT_MAX_POINTS)]
+    max_points: u32,
+    /// Worker threads running the estimator.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Flow/pose requests that may wait for a worker; beyond it requests get `overloaded`.
+    #[arg(long, default_value_t = 8)]
+    queue: usize,
+    /// Clients that may be connected at once.
+    #[arg(long, default_value_t = rcp_proto::DEFAULT_MAX_CLIENTS as usize)]
+    max_clients: usize,
+    /// Requests one client may have in flight at once.
+    #[arg(long, default_value_t = rcp_proto::DEFAULT_MAX_IN_FLIGHT_PER_CLIENT as usize)]
+    max_in_flight: usize,
+    /// Busy-poll this many microseconds after a request before blocking (0 = always block).
+    /// Spinning costs up to this much of one core per request and saves ~40 us per wake-up.
+    #[arg(long, default_value_t = 200)]
+    spin_us: u64,
+    /// Seconds between reclaiming the shared memory of clients that died.
+    #[arg(long, default_value_t = 1.0)]
+    cleanup_interval_s: f64,
+    /// ICP: most alternations per request.
+    #[arg(long, default_value_t = IcpSettings::default().max_iterations)]
+    icp_max_iterations: usize,
+    /// ICP: ignore pairs farther apart than this (metres); default uses every pair.
+    #[arg(long)]
+    icp_max_distance: Option<f32>,
+    /// Log format on stderr.
+    #[arg(long, value_enum, default_value_t = LogFormat::Pretty)]
+    log: LogFormat,
+    /// Log filter (tracing EnvFilter syntax); `debug` logs every request with its timings.
+    #[arg(long, default_value = "info")]
+    log_level: String,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    init_logging(args.log, &args.log_level);
+    // iceoryx2 warns "No config file was loaded" in every process (its defaults are what rcpd
+    // wants); keep its console logger to errors unless the operator sets IOX2_LOG_LEVEL.
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
+            tracing::error!(error = %e, "cannot install the signal handler");
+            return ExitCode::FAILURE;
+        }
+    }
+    let icp_defaults = IcpSettings::default();
+    let config = DaemonConfig {
+        service: args.service.clone(),
+        estimator: args.estimator,
+        estimator_options: EstimatorOptions {
+            weights: args.weights.clone(),
+            icp: IcpSettings {
+                max_iterations: args.icp_max_iterations,
+                max_correspondence_distance: args
+                    .icp_max_distance
+                    .unwrap_or(icp_defaults.max_correspondence_distance),
+                ..icp_defaults
+            },
+        },
+        max_points: args.max_points,
+        workers: args.workers,
+        queue_capacity: args.queue,
+        max_clients: args.max_clients,
+        max_in_flight_per_client: args.max_in_flight,
+        spin: Duration::from_micros(args.spin_us),
+        cleanup_interval: Duration::from_secs_f64(args.cleanup_interval_s.max(0.01)),
+    };
+    let result = daemon::run(&config, stop, |info| {
+        tracing::info!(
+            "ready service={} estimator={} points<={} workers={} queue={} max_clients={} spin_us={}",
+            config.service,
+            rcp_proto::read_fixed_str(&info.estimator),
+            info.max_points,
+            info.workers,
+            info.queue_capacity,
+            info.max_clients,
+            info.spin_us
+        );
+    });
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e}");
+            eprintln!("rcpd: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_logging(format: LogFormat, filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_new(filter)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Pretty => builder.init(),
+        LogFormat::Json => builder.json().flatten_event(true).init(),
+    }
+}
