@@ -1,0 +1,154 @@
+//! rcp-eval: scene-flow metrics of the trained network next to zero-flow, nearest-neighbour and
+//! rigid-ICP baselines on the same pairs.
+//!
+//! rcp-eval --sim things --count 20 --seed 0 --iters 7 --json out.json
+//! rcp-eval --data /path/to/FlyingThings3D_subset_processed/val --iters 7 --pictures pics/
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use candle_core::DType;
+use clap::Parser;
+use indicatif::{ProgressBar, ProgressStyle};
+use rcp_geom::IcpParams;
+use rcp_train::data::SimKind;
+use rcp_train::eval::{
+    EvalOptions, EvalSource, default_weights, ensure_dir, evaluate_pair, summarize, table,
+};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser, Debug)]
+#[command(
+    version,
+    about = "Evaluate RCP scene flow against baselines (EPE3D, Acc3DS/R, Outliers3D)"
+)]
+struct Args {
+    /// Folder of HPLFlowNet samples (subfolders with pc1.npy, pc2.npy).
+    #[arg(long, conflicts_with = "sim")]
+    data: Option<PathBuf>,
+    /// Generate a held-out split of this kind instead.
+    #[arg(long, value_enum)]
+    sim: Option<SimKind>,
+    /// Number of pairs (simulated split; with --data, at most this many of the folders).
+    #[arg(long)]
+    count: Option<usize>,
+    /// Seed of the held-out split (simulated) or of the point drawing (folders).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Iterations after the initial flow (the paper: 7 on FlyingThings3D, 14 on KITTI).
+    #[arg(long, default_value_t = 7)]
+    iters: usize,
+    #[arg(long, default_value_t = 8192)]
+    points: usize,
+    /// Weights file (default: the shipped weights/rcp-flow.safetensors).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Pairs farther apart than this are ignored by the ICP baseline (metres; default all).
+    #[arg(long)]
+    icp_max_distance: Option<f32>,
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// One PNG per pair (bird's-eye and front view, and the error).
+    #[arg(long)]
+    pictures: Option<PathBuf>,
+    /// One PLY per pair: the source moved by the predicted flow, coloured by error.
+    #[arg(long)]
+    ply: Option<PathBuf>,
+}
+
+fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    let source = match (&a.data, a.sim) {
+        (Some(root), None) => {
+            let mut dirs = rcp_io::list_sample_dirs(root)
+                .with_context(|| format!("listing {}", root.display()))?;
+            if let Some(c) = a.count {
+                dirs.truncate(c);
+            }
+            if dirs.is_empty() {
+                bail!(
+                    "{}: no sample folders with pc1.npy and pc2.npy",
+                    root.display()
+                );
+            }
+            EvalSource::Folders { dirs, seed: a.seed }
+        }
+        (None, Some(kind)) => EvalSource::Sim {
+            kind,
+            count: a.count.unwrap_or(20),
+            seed: a.seed,
+        },
+        _ => bail!("give either --data DIR or --sim things|lidar"),
+    };
+    if !(rcp_model::MIN_POINTS..=rcp_model::MAX_POINTS).contains(&a.points) {
+        bail!(
+            "--points {}: the network takes {}..={}",
+            a.points,
+            rcp_model::MIN_POINTS,
+            rcp_model::MAX_POINTS
+        );
+    }
+    let weights = a.weights.clone().unwrap_or_else(default_weights);
+    let (net, _varmap, _cfg) = rcp_model::load_scene_flow(&weights, DType::F32)
+        .with_context(|| format!("loading weights {}", weights.display()))?;
+    let mut icp = IcpParams::default();
+    if let Some(d) = a.icp_max_distance {
+        icp.max_correspondence_distance = d;
+    }
+    let opts = EvalOptions {
+        iterations: a.iters,
+        points: a.points,
+        icp,
+        pictures: a.pictures.clone(),
+        ply: a.ply.clone(),
+    };
+    ensure_dir(&opts.pictures)?;
+    ensure_dir(&opts.ply)?;
+
+    let bar = ProgressBar::new(source.len() as u64);
+    bar.set_style(ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:30}] {pos}/{len} {msg}",
+    )?);
+    let mut results = Vec::with_capacity(source.len());
+    for i in 0..source.len() {
+        let (name, pair) = source.pair(i, a.points)?;
+        let r = evaluate_pair(&net, &name, &pair, &opts)
+            .with_context(|| format!("evaluating {name}"))?;
+        bar.set_message(format!(
+            "{name}: EPE3D {:.3} (ICP {:.3})",
+            r.model.epe3d, r.icp.epe3d
+        ));
+        results.push(r);
+        bar.inc(1);
+    }
+    bar.finish();
+    let summary = summarize(&results, &opts);
+    let title = match &a.data {
+        Some(root) => format!("{}", root.display()),
+        None => format!(
+            "simulated {} split, seed {}",
+            a.sim.map(|k| k.name()).unwrap_or("?"),
+            a.seed
+        ),
+    };
+    println!("{}", table(&title, &summary));
+    println!(
+        "mean seconds per pair: network {:.2}, ICP {:.2}; weights {}",
+        summary.mean_model_seconds,
+        summary.mean_icp_seconds,
+        weights.display()
+    );
+    if let Some(path) = &a.json {
+        let doc = serde_json::json!({
+            "title": title,
+            "weights": weights.display().to_string(),
+            "summary": summary,
+            "pairs": results,
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&doc)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,295 @@
+//! Evaluation of the network and of three baselines on the same pairs: zero flow, nearest
+//! neighbour (each source point moves onto its nearest target point) and rigid point-to-point
+//! ICP (rcp-geom). Each pair is drawn to a fixed number of points per cloud, independently.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use rcp_geom::{IcpParams, KnnIndex, icp};
+use rcp_model::{Mode, SceneFlowNet};
+use serde::Serialize;
+
+use crate::TrainError;
+use crate::data::{Pair, SimKind, draw_pair, held_out_seed, mix, read_sample};
+use crate::metrics::{FlowMetrics, MetricsMean, flow_metrics};
+use crate::pictures::{draw_pair_picture, error_color};
+
+/// The pairs to evaluate.
+pub enum EvalSource {
+    /// HPLFlowNet folders (sorted); pair `i` draws its points with seed `mix(seed + i)`.
+    Folders { dirs: Vec<PathBuf>, seed: u64 },
+    /// `count` simulated pairs with held-out seeds `held_out_seed(seed, i)`.
+    Sim {
+        kind: SimKind,
+        count: usize,
+        seed: u64,
+    },
+}
+
+impl EvalSource {
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Folders { dirs, .. } => dirs.len(),
+            Self::Sim { count, .. } => *count,
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Pair `i` with a display name.
+    pub fn pair(&self, i: usize, points: usize) -> Result<(String, Pair), TrainError> {
+        match self {
+            Self::Folders { dirs, seed } => {
+                let s = read_sample(&dirs[i])?;
+                let name = dirs[i]
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| format!("{i:05}"));
+                Ok((
+                    name,
+                    draw_pair(&s, points, mix(seed.wrapping_add(i as u64))),
+                ))
+            }
+            Self::Sim { kind, seed, .. } => {
+                let s = held_out_seed(*seed, i as u64);
+                let sample = rcp_sim::generate_flow_sample(kind.scene_kind(), s);
+                Ok((
+                    format!("{}-{i:04}", kind.name()),
+                    draw_pair(&sample, points, s),
+                ))
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    pub iterations: usize,
+    pub points: usize,
+    pub icp: IcpParams,
+    pub pictures: Option<PathBuf>,
+    pub ply: Option<PathBuf>,
+}
+
+/// Per-pair metrics of every method.
+#[derive(Debug, Clone, Serialize)]
+pub struct PairResult {
+    pub name: String,
+    pub model: FlowMetrics,
+    pub zero: FlowMetrics,
+    pub nearest: FlowMetrics,
+    pub icp: FlowMetrics,
+    pub model_seconds: f64,
+    pub icp_seconds: f64,
+}
+
+/// Means over the pairs.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalSummary {
+    pub count: usize,
+    pub points: usize,
+    pub iterations: usize,
+    pub model: FlowMetrics,
+    pub zero: FlowMetrics,
+    pub nearest: FlowMetrics,
+    pub icp: FlowMetrics,
+    pub mean_model_seconds: f64,
+    pub mean_icp_seconds: f64,
+}
+
+fn to_tensor(points: &[[f32; 3]]) -> Result<Tensor, TrainError> {
+    let flat: Vec<f32> = points.iter().flatten().copied().collect();
+    Ok(Tensor::from_vec(flat, (points.len(), 3), &Device::Cpu)?)
+}
+
+/// Final flow of the network at `iterations`.
+pub fn predict(
+    net: &SceneFlowNet,
+    pair: &Pair,
+    iterations: usize,
+) -> Result<Vec<[f32; 3]>, TrainError> {
+    let preds = net.forward(
+        &to_tensor(&pair.src)?,
+        &to_tensor(&pair.tgt)?,
+        iterations,
+        Mode::Eval,
+    )?;
+    let last = preds
+        .last()
+        .expect("the network returns at least one prediction");
+    Ok(last
+        .to_vec2::<f32>()?
+        .into_iter()
+        .map(|r| [r[0], r[1], r[2]])
+        .collect())
+}
+
+/// Nearest-neighbour baseline: flow onto the nearest target point.
+pub fn nearest_flow(pair: &Pair) -> Vec<[f32; 3]> {
+    let index = KnnIndex::new(&pair.tgt);
+    pair.src
+        .iter()
+        .map(|p| {
+            let q = pair.tgt[index.nearest(*p).0 as usize];
+            [q[0] - p[0], q[1] - p[1], q[2] - p[2]]
+        })
+        .collect()
+}
+
+/// Rigid ICP baseline: flow of the estimated rigid motion (zero flow if ICP fails).
+pub fn icp_flow(pair: &Pair, params: &IcpParams) -> Vec<[f32; 3]> {
+    match icp(&pair.src, &pair.tgt, params) {
+        Ok(r) => pair
+            .src
+            .iter()
+            .map(|p| {
+                let q = r.transform.apply(*p);
+                [q[0] - p[0], q[1] - p[1], q[2] - p[2]]
+            })
+            .collect(),
+        Err(_) => vec![[0.0; 3]; pair.src.len()],
+    }
+}
+
+fn moved(src: &[[f32; 3]], flow: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    src.iter()
+        .zip(flow)
+        .map(|(p, f)| [p[0] + f[0], p[1] + f[1], p[2] + f[2]])
+        .collect()
+}
+
+/// Evaluates one pair with every method, writing its picture and PLY where asked.
+pub fn evaluate_pair(
+    net: &SceneFlowNet,
+    name: &str,
+    pair: &Pair,
+    opts: &EvalOptions,
+) -> Result<PairResult, TrainError> {
+    let t0 = Instant::now();
+    let flow = predict(net, pair, opts.iterations)?;
+    let model_seconds = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let icp = icp_flow(pair, &opts.icp);
+    let icp_seconds = t1.elapsed().as_secs_f64();
+    let model = flow_metrics(&flow, &pair.gt);
+    let zero = flow_metrics(&vec![[0.0; 3]; pair.src.len()], &pair.gt);
+    let nearest = flow_metrics(&nearest_flow(pair), &pair.gt);
+    let icp = flow_metrics(&icp, &pair.gt);
+    if opts.pictures.is_some() || opts.ply.is_some() {
+        let m = moved(&pair.src, &flow);
+        let errors: Vec<f32> = flow
+            .iter()
+            .zip(&pair.gt)
+            .map(|(f, g)| {
+                ((f[0] - g[0]).powi(2) + (f[1] - g[1]).powi(2) + (f[2] - g[2]).powi(2)).sqrt()
+            })
+            .collect();
+        if let Some(dir) = &opts.pictures {
+            let title = format!(
+                "{name}: {} points, {} iterations, EPE3D {:.3} m (ICP {:.3}, nearest {:.3}, zero {:.3})",
+                pair.src.len(),
+                opts.iterations,
+                model.epe3d,
+                icp.epe3d,
+                nearest.epe3d,
+                zero.epe3d
+            );
+            draw_pair_picture(
+                &dir.join(format!("{name}.png")),
+                &title,
+                &pair.src,
+                &pair.tgt,
+                &m,
+                &errors,
+            )?;
+        }
+        if let Some(dir) = &opts.ply {
+            let colors: Vec<[u8; 3]> = errors.iter().map(|&e| error_color(e)).collect();
+            let path = dir.join(format!("{name}-moved.ply"));
+            rcp_io::write_ply(&path, &m, Some(&colors))
+                .map_err(|e| TrainError::Config(format!("writing {}: {e}", path.display())))?;
+        }
+    }
+    Ok(PairResult {
+        name: name.to_string(),
+        model,
+        zero,
+        nearest,
+        icp,
+        model_seconds,
+        icp_seconds,
+    })
+}
+
+/// Means of per-pair results.
+pub fn summarize(results: &[PairResult], opts: &EvalOptions) -> EvalSummary {
+    let mut acc = [
+        MetricsMean::default(),
+        MetricsMean::default(),
+        MetricsMean::default(),
+        MetricsMean::default(),
+    ];
+    for r in results {
+        acc[0].add(&r.model);
+        acc[1].add(&r.zero);
+        acc[2].add(&r.nearest);
+        acc[3].add(&r.icp);
+    }
+    let n = results.len().max(1) as f64;
+    EvalSummary {
+        count: results.len(),
+        points: opts.points,
+        iterations: opts.iterations,
+        model: acc[0].mean(),
+        zero: acc[1].mean(),
+        nearest: acc[2].mean(),
+        icp: acc[3].mean(),
+        mean_model_seconds: results.iter().map(|r| r.model_seconds).sum::<f64>() / n,
+        mean_icp_seconds: results.iter().map(|r| r.icp_seconds).sum::<f64>() / n,
+    }
+}
+
+/// Markdown table of a summary.
+pub fn table(title: &str, s: &EvalSummary) -> String {
+    let mut out = format!(
+        "{title} ({} pairs, {} points per cloud, {} iterations)\n\n| method | EPE3D (m) | Acc3DS | Acc3DR | Outliers3D |\n|---|---|---|---|---|\n",
+        s.count, s.points, s.iterations
+    );
+    for (name, m) in [
+        ("RCP (this model)", &s.model),
+        ("rigid ICP", &s.icp),
+        ("nearest neighbour", &s.nearest),
+        ("zero flow", &s.zero),
+    ] {
+        out.push_str(&format!(
+            "| {name} | {:.4} | {:.4} | {:.4} | {:.4} |\n",
+            m.epe3d, m.acc3ds, m.acc3dr, m.outliers3d
+        ));
+    }
+    out
+}
+
+/// Creates an output folder if asked for one.
+pub fn ensure_dir(dir: &Option<PathBuf>) -> Result<(), TrainError> {
+    if let Some(d) = dir {
+        std::fs::create_dir_all(d).map_err(|source| TrainError::Io {
+            path: d.clone(),
+            source,
+        })?;
+    }
+    Ok(())
+}
+
+/// Default shipped weights: `weights/rcp-flow.safetensors` of the current directory when it
+/// exists, else the repository's copy next to this crate.
+pub fn default_weights() -> PathBuf {
+    let local = Path::new("weights/rcp-flow.safetensors");
+    if local.exists() {
+        local.to_path_buf()
+    } else {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/rcp-flow.safetensors")
+    }
+}
