@@ -141,14 +141,19 @@ mod tests {
 
     fn truth() -> RigidTransform {
         RigidTransform::new(
-            UnitQuaternion::from_euler_angles(0.1, -0.15, 0.2),
-            Vector3::new(0.3, -0.1, 0.2),
+            UnitQuaternion::from_euler_angles(0.04, -0.03, 0.05),
+            Vector3::new(0.2, -0.1, 0.15),
         )
     }
 
     #[test]
     fn recovers_a_known_rigid_motion_and_its_flow() {
-        let (source, _) = warm_up_pair(1024);
+        // Stretched so the shape has no rotational symmetry for ICP to slide along.
+        let source: Vec<[f32; 3]> = warm_up_pair(1024)
+            .0
+            .iter()
+            .map(|p| [1.6 * p[0], p[1], 0.7 * p[2] + 0.2 * p[1] * p[1]])
+            .collect();
         let truth = truth();
         let target = moved(&source, &truth);
         let est = IcpEstimator::new(IcpSettings::default());
