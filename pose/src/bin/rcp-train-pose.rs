@@ -1,0 +1,244 @@
+//! Trains the RCP pose network on on-the-fly ModelNet40-like pairs (training shape families),
+//! validating on the validation families; resumable checkpoints in runs/pose-<name>/.
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use indicatif::{ProgressBar, ProgressStyle};
+use rcp_pose::PoseConfig;
+use rcp_pose::optim::AdamWConfig;
+use rcp_pose::train::{Trainer, training_pair, validate};
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser, Debug)]
+#[command(about = "Train the RCP registration network (paper section 3)")]
+struct Args {
+    /// Run name: files go to <runs>/pose-<name>/
+    #[arg(long, default_value = "main")]
+    name: String,
+    #[arg(long, default_value = "runs")]
+    runs: PathBuf,
+    /// Continue from <run>/checkpoint.safetensors (weights, AdamW moments, step)
+    #[arg(long)]
+    resume: bool,
+    /// Stop after this many optimiser steps in total (including resumed ones)
+    #[arg(long, default_value_t = 100_000)]
+    steps: u64,
+    /// Stop after this many minutes of wall time in this process
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// Iterations after the initial pose (paper: 7)
+    #[arg(long, default_value_t = 7)]
+    iterations: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Halve the learning rate every this many steps (paper: step decay by 0.5)
+    #[arg(long, default_value_t = 2000)]
+    lr_halve_every: u64,
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    /// Clip the global gradient norm at this value
+    #[arg(long, default_value_t = 10.0)]
+    clip: f64,
+    /// Seed of the initial weights and of the training pairs
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Minutes between checkpoints
+    #[arg(long, default_value_t = 5.0)]
+    checkpoint_minutes: f64,
+    /// Validate every this many steps
+    #[arg(long, default_value_t = 50)]
+    val_every: u64,
+    /// Validation pairs (seeds 0..count of the validation split)
+    #[arg(long, default_value_t = 8)]
+    val_count: usize,
+    /// Internal resolution divisor of a new run (4: 1/4 of the input points, 2: 1/2)
+    #[arg(long, default_value_t = 4)]
+    internal_divisor: usize,
+    /// Also write weights only (no optimiser state) here at every checkpoint
+    #[arg(long)]
+    export: Option<PathBuf>,
+}
+
+struct Log {
+    file: std::fs::File,
+    bar: ProgressBar,
+}
+
+impl Log {
+    fn line(&mut self, s: &str) {
+        let _ = writeln!(self.file, "{s}");
+        let _ = self.file.flush();
+        self.bar.println(s);
+    }
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    if args.iterations > rcp_model::MAX_ITERATIONS {
+        bail!(
+            "--iterations {} exceeds {}",
+            args.iterations,
+            rcp_model::MAX_ITERATIONS
+        );
+    }
+    let dir = args.runs.join(format!("pose-{}", args.name));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let ck = dir.join("checkpoint.safetensors");
+    let adam = AdamWConfig {
+        weight_decay: args.weight_decay,
+        ..AdamWConfig::default()
+    };
+    let mut tr = if args.resume {
+        Trainer::resume(&ck, adam).with_context(|| format!("resuming from {}", ck.display()))?
+    } else {
+        if ck.exists() {
+            bail!(
+                "{} exists: pass --resume or use another --name",
+                ck.display()
+            );
+        }
+        let cfg = PoseConfig {
+            internal_divisor: args.internal_divisor,
+            ..PoseConfig::default()
+        };
+        Trainer::new(&cfg, args.seed, adam)?
+    };
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("train.log"))?;
+    let curve_path = dir.join("curve.csv");
+    let new_curve = !curve_path.exists();
+    let mut curve = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&curve_path)?;
+    if new_curve {
+        writeln!(
+            curve,
+            "step,elapsed_s,train_loss_avg,train_last_avg,val_error_r_deg,val_error_t,val_median_error_r_deg,val_median_error_t,val_mae_r_deg,val_mae_t"
+        )?;
+    }
+    let bar = ProgressBar::new(args.steps);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {per_sec} {msg}")
+            .expect("valid template"),
+    );
+    bar.set_position(tr.step_count());
+    let mut log = Log { file, bar };
+    let start = tr.step_count();
+    log.line(&format!(
+        "start step {start} args {args:?} threads rayon={:?} candle={:?}",
+        std::env::var("RAYON_NUM_THREADS").ok(),
+        std::env::var("CANDLE_NUM_THREADS").ok()
+    ));
+    let t0 = Instant::now();
+    let mut last_ck = Instant::now();
+    let (mut sum_loss, mut sum_last, mut n_avg) = (0.0, 0.0, 0u64);
+    let mut step_time = Duration::ZERO;
+    let meta = |tr: &Trainer, a: &Args| {
+        HashMap::from([
+            ("iterations".to_string(), a.iterations.to_string()),
+            ("seed".to_string(), a.seed.to_string()),
+            ("step".to_string(), tr.step_count().to_string()),
+        ])
+    };
+    let checkpoint = |tr: &Trainer, log: &mut Log, a: &Args| -> Result<()> {
+        tr.save_checkpoint(&ck, &meta(tr, a))?;
+        if let Some(e) = &a.export {
+            tr.save_weights(e, &meta(tr, a))?;
+        }
+        log.line(&format!(
+            "checkpoint step {} -> {}",
+            tr.step_count(),
+            ck.display()
+        ));
+        Ok(())
+    };
+    while tr.step_count() < args.steps {
+        if let Some(m) = args.minutes
+            && t0.elapsed().as_secs_f64() > m * 60.0
+        {
+            break;
+        }
+        let step = tr.step_count();
+        let lr = args.lr * 0.5f64.powi((step / args.lr_halve_every.max(1)) as i32);
+        let pair = training_pair(args.seed, step);
+        let ts = Instant::now();
+        match tr.step(&pair, args.iterations, lr, Some(args.clip)) {
+            Ok(o) => {
+                sum_loss += o.loss;
+                sum_last += o.last;
+                n_avg += 1;
+                log.bar.set_message(format!(
+                    "loss {:.4} last {:.4} |g| {:.2}",
+                    o.loss, o.last, o.grad_norm
+                ));
+                if (step + 1) % 10 == 0 {
+                    let _ = writeln!(
+                        log.file,
+                        "step {} loss {:.5} last {:.5} grad_norm {:.3} lr {lr:.2e} step_s {:.2}",
+                        step + 1,
+                        o.loss,
+                        o.last,
+                        o.grad_norm,
+                        ts.elapsed().as_secs_f64()
+                    );
+                }
+            }
+            Err(e) => {
+                // the optimiser did not move; count the pair as seen so the data stays aligned
+                log.line(&format!("step {step}: skipped ({e})"));
+                tr.opt_skip();
+            }
+        }
+        step_time += ts.elapsed();
+        log.bar.set_position(tr.step_count());
+        let s = tr.step_count();
+        if s % args.val_every == 0 {
+            let tv = Instant::now();
+            let (sum, _) = validate(&tr.net, args.iterations, args.val_count, 0)?;
+            let n = n_avg.max(1) as f64;
+            writeln!(
+                curve,
+                "{s},{:.1},{:.5},{:.5},{:.4},{:.5},{:.4},{:.5},{:.4},{:.5}",
+                t0.elapsed().as_secs_f64(),
+                sum_loss / n,
+                sum_last / n,
+                sum.error_r_deg,
+                sum.error_t,
+                sum.median_error_r_deg,
+                sum.median_error_t,
+                sum.mae_r_deg,
+                sum.mae_t
+            )?;
+            curve.flush()?;
+            log.line(&format!(
+                "val step {s}: Error(R) {:.3} deg (median {:.3}), Error(t) {:.4} (median {:.4}), train loss avg {:.4}, {:.2} s/step, val {:.1} s",
+                sum.error_r_deg,
+                sum.median_error_r_deg,
+                sum.error_t,
+                sum.median_error_t,
+                sum_loss / n,
+                step_time.as_secs_f64() / n,
+                tv.elapsed().as_secs_f64()
+            ));
+            (sum_loss, sum_last, n_avg) = (0.0, 0.0, 0);
+            step_time = Duration::ZERO;
+        }
+        if last_ck.elapsed().as_secs_f64() > args.checkpoint_minutes * 60.0 {
+            checkpoint(&tr, &mut log, &args)?;
+            last_ck = Instant::now();
+        }
+    }
+    checkpoint(&tr, &mut log, &args)?;
+    log.bar.finish();
+    log.line(&format!("done at step {}", tr.step_count()));
+    Ok(())
+}

@@ -1,0 +1,208 @@
+//! Evaluation of the pose network against rigid ICP from identity, on pair folders or on
+//! simulated validation pairs: MAE(R), MAE(t), Error(R), Error(t) (see [`crate::metrics`]).
+
+use crate::estimator::RcpPoseEstimator;
+use crate::metrics::{PairErrors, Summary, pair_errors, summarise};
+use crate::pictures::draw_pair;
+use crate::train::transform_of;
+use crate::weights::PoseError;
+use rcp_geom::{IcpParams, RigidTransform, icp};
+use rcp_io::PosePair;
+use rcp_sim::{ShapeSplit, generate_pose_pair};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Where the pairs come from.
+#[derive(Clone, Debug)]
+pub enum PairSource {
+    /// A folder of pair folders (`src.npy`, `tgt.npy`, `transform.npy`), sorted by name.
+    Folders(PathBuf),
+    /// `count` pairs of a simulated split, seeds `seed..seed+count`.
+    Sim {
+        split: ShapeSplit,
+        count: usize,
+        seed: u64,
+    },
+}
+
+/// Named pairs with their ground truth.
+pub fn load_pairs(source: &PairSource) -> Result<Vec<(String, PosePair)>, PoseError> {
+    match source {
+        PairSource::Folders(root) => {
+            let dirs = rcp_io::list_sample_dirs(root)
+                .map_err(|e| PoseError::Input(format!("{}: {e}", root.display())))?;
+            if dirs.is_empty() {
+                return Err(PoseError::Input(format!(
+                    "{}: no pair folders (subfolders with src.npy) found",
+                    root.display()
+                )));
+            }
+            dirs.iter()
+                .map(|d| {
+                    let p =
+                        rcp_io::read_pose_pair(d).map_err(|e| PoseError::Input(e.to_string()))?;
+                    if p.transform.is_none() {
+                        return Err(PoseError::Input(format!(
+                            "{}: no transform.npy, cannot score this pair",
+                            d.display()
+                        )));
+                    }
+                    let name = d
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_else(|| d.display().to_string());
+                    Ok((name, p))
+                })
+                .collect()
+        }
+        PairSource::Sim { split, count, seed } => Ok((0..*count as u64)
+            .map(|i| {
+                let s = seed + i;
+                (format!("sim-{s:05}"), generate_pose_pair(*split, s))
+            })
+            .collect()),
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct PairResult {
+    pub name: String,
+    pub model: PairErrors,
+    pub icp: PairErrors,
+    pub model_ms: f64,
+    pub icp_ms: f64,
+    /// predicted (model) and ICP poses as row-major 4x4
+    pub model_pose: [[f64; 4]; 4],
+    pub icp_pose: [[f64; 4]; 4],
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    pub weights: String,
+    pub iterations: usize,
+    pub model: Summary,
+    pub icp: Summary,
+    pub mean_model_ms: f64,
+    pub mean_icp_ms: f64,
+    pub pairs: Vec<PairResult>,
+}
+
+fn matrix_rows(t: &RigidTransform) -> [[f64; 4]; 4] {
+    let m = t.matrix();
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
+/// Runs the model and ICP (identity start, default parameters) on every pair; draws a picture
+/// per pair into `pictures` when given.
+pub fn evaluate(
+    est: &RcpPoseEstimator,
+    weights_name: &str,
+    pairs: &[(String, PosePair)],
+    iterations: usize,
+    pictures: Option<&Path>,
+    mut progress: impl FnMut(usize),
+) -> Result<EvalReport, PoseError> {
+    if let Some(dir) = pictures {
+        std::fs::create_dir_all(dir).map_err(|source| PoseError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+    }
+    let mut results = Vec::with_capacity(pairs.len());
+    for (i, (name, pair)) in pairs.iter().enumerate() {
+        let truth = transform_of(pair)?;
+        let t = Instant::now();
+        let pred = est
+            .pose(&pair.src, &pair.tgt, iterations)
+            .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
+        let model_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        let icp_pose = icp(&pair.src, &pair.tgt, &IcpParams::default())
+            .map(|r| r.transform)
+            .map_err(|e| PoseError::Input(format!("pair {name}: ICP: {e}")))?;
+        let icp_ms = t.elapsed().as_secs_f64() * 1e3;
+        if let Some(dir) = pictures {
+            draw_pair(&dir.join(format!("{name}.png")), pair, &pred)?;
+        }
+        results.push(PairResult {
+            name: name.clone(),
+            model: pair_errors(&pred, &truth),
+            icp: pair_errors(&icp_pose, &truth),
+            model_ms,
+            icp_ms,
+            model_pose: matrix_rows(&pred),
+            icp_pose: matrix_rows(&icp_pose),
+        });
+        progress(i + 1);
+    }
+    let n = results.len().max(1) as f64;
+    Ok(EvalReport {
+        weights: weights_name.to_string(),
+        iterations,
+        model: summarise(&results.iter().map(|r| r.model).collect::<Vec<_>>()),
+        icp: summarise(&results.iter().map(|r| r.icp).collect::<Vec<_>>()),
+        mean_model_ms: results.iter().map(|r| r.model_ms).sum::<f64>() / n,
+        mean_icp_ms: results.iter().map(|r| r.icp_ms).sum::<f64>() / n,
+        pairs: results,
+    })
+}
+
+/// The report as a Markdown table (means over pairs; medians of the isotropic errors).
+pub fn format_table(r: &EvalReport) -> String {
+    let row = |name: &str, s: &Summary, ms: f64| {
+        format!(
+            "| {name} | {:.3} | {:.4} | {:.3} | {:.4} | {:.3} | {:.4} | {:.0} |\n",
+            s.mae_r_deg,
+            s.mae_t,
+            s.error_r_deg,
+            s.error_t,
+            s.median_error_r_deg,
+            s.median_error_t,
+            ms
+        )
+    };
+    let mut out = format!(
+        "{} pairs, model {} with {} iterations\n\n",
+        r.model.pairs, r.weights, r.iterations
+    );
+    out += "| method | MAE(R) deg | MAE(t) | Error(R) deg | Error(t) | median Error(R) | median Error(t) | ms/pair |\n";
+    out += "|---|---|---|---|---|---|---|---|\n";
+    out += &row("RCP pose", &r.model, r.mean_model_ms);
+    out += &row("ICP (identity start)", &r.icp, r.mean_icp_ms);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::PoseConfig;
+
+    #[test]
+    fn evaluates_folders_and_sim_pairs_with_pictures() {
+        let dir = tempfile::tempdir().unwrap();
+        let pairs = load_pairs(&PairSource::Sim {
+            split: ShapeSplit::Validation,
+            count: 2,
+            seed: 7,
+        })
+        .unwrap();
+        for (name, p) in &pairs {
+            rcp_io::write_pose_pair(&dir.path().join(name), p).unwrap();
+        }
+        let back = load_pairs(&PairSource::Folders(dir.path().to_path_buf())).unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!(back[0].1.src, pairs[0].1.src);
+        let est = RcpPoseEstimator::with_seed(1, &PoseConfig::default()).unwrap();
+        let pics = dir.path().join("pics");
+        let r = evaluate(&est, "seeded", &back, 1, Some(&pics), |_| {}).unwrap();
+        assert_eq!(r.pairs.len(), 2);
+        assert!(r.icp.error_r_deg.is_finite() && r.model.error_r_deg.is_finite());
+        assert!(pics.join("sim-00007.png").exists());
+        let table = format_table(&r);
+        assert!(table.contains("ICP (identity start)"));
+        // an empty folder is a clear error
+        let empty = tempfile::tempdir().unwrap();
+        assert!(load_pairs(&PairSource::Folders(empty.path().to_path_buf())).is_err());
+    }
+}

@@ -1,0 +1,266 @@
+//! The registration variant of RCP (paper section 3), built from rcp-model's blocks.
+//!
+//! - Features of both clouds (shared PointNet++), initial flow by feature matching, initial
+//!   pose = weighted Kabsch of that flow at the 1/4 level (uniform weights).
+//! - Per iteration, with the current pose X (detached, as the flow network detaches its warped
+//!   points): the pose's per-point flow; features re-extracted at the moved source; the
+//!   point-wise optimisation gives auxiliary flows and a cost; per-point confidences from the
+//!   cost weight a Kabsch fit of the auxiliary flows: the auxiliary pose Z; the GRU updates its
+//!   hidden state; max-pooled over the points, a head predicts a residual motion dZ (unit
+//!   quaternion from `1 + a, b, c, d` normalised, and a translation) and `X = dZ ∘ Z`.
+//!
+//! Internal resolution: the 1/4 level of the input, as in the flow network (512 points for a
+//! 2048-point cloud, 358 for the 1434 points a 70 % crop keeps). See README for the measured
+//! cost that led to it.
+
+use crate::kabsch::{PoseTensors, weighted_kabsch};
+use candle_core::{D, DType, Device, Result, Tensor, bail};
+use candle_nn::VarBuilder;
+use rcp_model::blocks::{Group, Linear, points_tensor, tensor_points};
+use rcp_model::neighbors;
+use rcp_model::net::{
+    FeatureExtraction, FeatureMatching, GruReg, HIDDEN, Levels, PointWiseOptimLayer, Pyramid,
+    SourceContext,
+};
+use rcp_model::{MAX_ITERATIONS, MAX_POINTS, MIN_POINTS, Mode, RcpConfig};
+
+/// Network hyper-parameters that are not weight shapes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PoseConfig {
+    /// Configuration of the shared blocks. The auxiliary step defaults to 1.0 here (a full
+    /// soft closest-point step before the rigid fit), not the flow network's 0.1.
+    pub blocks: RcpConfig,
+    /// Scale of the residual head's outputs (keeps the first updates small).
+    pub residual_scale: f64,
+    /// Internal resolution = input points / this (4: the flow network's 1/4 level; 2: twice
+    /// as many points, the first set_conv then runs on every input point).
+    pub internal_divisor: usize,
+}
+
+impl Default for PoseConfig {
+    fn default() -> Self {
+        Self {
+            blocks: RcpConfig {
+                auxiliary_step: 1.0,
+                neighbourhood_radius: 1.0,
+                support_radius: 10.0,
+                ..RcpConfig::default()
+            },
+            residual_scale: 0.1,
+            internal_divisor: 4,
+        }
+    }
+}
+
+/// Poses after every stage: index 0 = initial pose, then one per iteration.
+#[derive(Clone, Debug)]
+pub struct PoseOutput {
+    pub poses: Vec<PoseTensors>,
+    /// the auxiliary (Kabsch) pose of each iteration, before the residual
+    pub auxiliary: Vec<PoseTensors>,
+}
+
+#[derive(Clone, Debug)]
+pub struct RcpPoseNet {
+    dtype: DType,
+    cfg: PoseConfig,
+    feature_extraction: FeatureExtraction,
+    feature_matching: FeatureMatching,
+    pointwise_optim_layer: PointWiseOptimLayer,
+    gru: GruReg,
+    confidence: Linear,
+    head0: Linear,
+    head1: Linear,
+}
+
+fn check_cloud(points: &[[f32; 3]], what: &str) -> Result<()> {
+    if points.len() < MIN_POINTS || points.len() > MAX_POINTS {
+        bail!(
+            "{what}: {} points, the network takes {MIN_POINTS}..={MAX_POINTS}",
+            points.len()
+        );
+    }
+    if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+        bail!("{what}: point {i} is not finite");
+    }
+    Ok(())
+}
+
+fn level(n: usize, div: usize) -> usize {
+    (n / div).max(2)
+}
+
+fn group(known: &[[f32; 3]], centres: &[[f32; 3]], k: usize) -> Result<Group> {
+    let k = k.min(known.len());
+    let (idx, _) = neighbors::knn(known, centres, k);
+    Group::new(idx, k, known.len())
+}
+
+fn fps(points: &[[f32; 3]], m: usize) -> Vec<u32> {
+    neighbors::farthest_point_sampling(points, m, neighbors::canonical_start(points))
+}
+
+/// The flow network's pyramid for divisor 4; for divisor 2 the "1/2" level is the full cloud
+/// and every coarser level holds twice the points (same neighbourhood sizes).
+fn pyramid(points: &[[f32; 3]], div: usize, dt: DType) -> Result<Pyramid> {
+    match div {
+        4 => Pyramid::new(points, dt),
+        2 => {
+            let n = points.len();
+            let fps2: Vec<u32> = (0..n as u32).collect();
+            let fps4 = fps(points, level(n, 2));
+            let levels = Levels::new(points.to_vec(), &fps2, &fps4, dt)?;
+            let p8 = neighbors::gather_points(&levels.p4, &fps(&levels.p4, level(n, 4)));
+            let p16 = neighbors::gather_points(&p8, &fps(&p8, level(n, 8)));
+            let p32 = neighbors::gather_points(&p16, &fps(&p16, level(n, 16)));
+            Ok(Pyramid {
+                g48: group(&levels.p4, &p8, 32)?,
+                g816: group(&p8, &p16, 24)?,
+                g1632: group(&p16, &p32, 16)?,
+                t8: points_tensor(&p8, dt)?,
+                t16: points_tensor(&p16, dt)?,
+                t32: points_tensor(&p32, dt)?,
+                fps2,
+                fps4,
+                levels,
+                p8,
+                p16,
+                p32,
+            })
+        }
+        other => bail!("internal_divisor {other}: supported values are 2 and 4"),
+    }
+}
+
+/// `[1, 6]` head output -> residual pose (rotation from the normalised quaternion
+/// `(1 + a, b, c, d)`, translation `(e, f, g)`).
+fn residual_pose(x: &Tensor) -> Result<PoseTensors> {
+    let dt = x.dtype();
+    let x = x.flatten_all()?;
+    let one = Tensor::from_vec(vec![1.0f32, 0.0, 0.0, 0.0], 4, &Device::Cpu)?.to_dtype(dt)?;
+    let q = (x.narrow(0, 0, 4)? + one)?;
+    let q = q.broadcast_div(&q.sqr()?.sum_all()?.sqrt()?)?;
+    Ok(PoseTensors {
+        rotation: crate::kabsch::quaternion_to_matrix(&q)?,
+        translation: x.narrow(0, 4, 3)?.reshape((1, 3))?,
+    })
+}
+
+impl RcpPoseNet {
+    pub fn new(vb: VarBuilder, cfg: &PoseConfig) -> Result<Self> {
+        let head1 = Linear::new(vb.pp("pose_head.1"), HIDDEN, 7, true)?;
+        Ok(Self {
+            dtype: vb.dtype(),
+            cfg: cfg.clone(),
+            feature_extraction: FeatureExtraction::new(vb.pp("feature_extraction"))?,
+            feature_matching: FeatureMatching::new(vb.pp("feature_matching"), &cfg.blocks)?,
+            pointwise_optim_layer: PointWiseOptimLayer::new(
+                vb.pp("pointwise_optim_layer"),
+                &cfg.blocks,
+            )?,
+            gru: GruReg::new(vb.pp("gru"))?,
+            confidence: Linear::new(vb.pp("confidence"), HIDDEN, 1, true)?,
+            head0: Linear::new(vb.pp("pose_head.0"), HIDDEN, HIDDEN, true)?,
+            head1,
+        })
+    }
+
+    pub fn config(&self) -> &PoseConfig {
+        &self.cfg
+    }
+
+    /// Poses mapping `src` onto `tgt` after 0..=iterations iterations.
+    pub fn forward(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+        mode: Mode,
+    ) -> Result<PoseOutput> {
+        if iterations > MAX_ITERATIONS {
+            bail!("iterations: {iterations} requested, at most {MAX_ITERATIONS}");
+        }
+        check_cloud(src, "source cloud")?;
+        check_cloud(tgt, "target cloud")?;
+        let dt = self.dtype;
+        let div = self.cfg.internal_divisor;
+        let (sp, tp) = rayon::join(|| pyramid(src, div, dt), || pyramid(tgt, div, dt));
+        let (sp, tp) = (sp?, tp?);
+        let sx = SourceContext::new(&sp, dt)?;
+        let f_src = self.feature_extraction.forward(&sp.levels, mode)?;
+        let f_tgt = self.feature_extraction.forward(&tp.levels, mode)?;
+        let (_, flow_lr) = self
+            .feature_matching
+            .forward(&sp, &tp, &sx, &f_src, &f_tgt, mode)?;
+        let l = &sp.levels;
+        let n4 = l.p4.len();
+        let uniform = Tensor::ones((n4, 1), dt, &Device::Cpu)?;
+        let initial = weighted_kabsch(&l.t4, &(&l.t4 + &flow_lr)?, &uniform)?;
+        let mut poses = vec![initial];
+        let mut auxiliary = Vec::new();
+        if iterations == 0 {
+            return Ok(PoseOutput { poses, auxiliary });
+        }
+        let mut hidden = self.gru.hidden_init(&l.t4, &f_src, &sx, mode)?;
+        let ctx = self
+            .pointwise_optim_layer
+            .context(&tp.levels, &f_tgt, &sx.curvature)?;
+        for _ in 0..iterations {
+            let current = poses.last().expect("initial pose").detach();
+            let warped = current.apply(&l.t1)?;
+            let warped_lr = current.apply(&l.t4)?;
+            let flow_lr = (&warped_lr - &l.t4)?;
+            let wl = Levels::new(tensor_points(&warped)?, &sp.fps2, &sp.fps4, dt)?;
+            let f_w = self.feature_extraction.forward(&wl, mode)?;
+            let (aux_flow, cost) = self
+                .pointwise_optim_layer
+                .forward(&wl, &f_w, &tp.levels, &ctx, &flow_lr)?;
+            let w = candle_nn::ops::sigmoid(&self.confidence.forward(&cost)?)?;
+            let z = weighted_kabsch(&l.t4, &(&l.t4 + &aux_flow)?, &w)?;
+            hidden = self
+                .gru
+                .forward(&hidden, &l.t4, &f_w, &cost, &aux_flow, &sx, mode)?;
+            let pooled = hidden.max_keepdim(0)?; // [1, HIDDEN]
+            let r = self
+                .head1
+                .forward(&self.head0.forward(&pooled)?.relu()?)?
+                .affine(self.cfg.residual_scale, 0.0)?;
+            let dz = residual_pose(&r)?;
+            poses.push(dz.compose(&z)?);
+            auxiliary.push(z);
+        }
+        Ok(PoseOutput { poses, auxiliary })
+    }
+
+    /// Convenience for tests and tools: the cloud as a tensor of this network's dtype.
+    pub fn points(&self, p: &[[f32; 3]]) -> Result<Tensor> {
+        points_tensor(p, self.dtype)
+    }
+}
+
+/// Mean distance between the source moved by the predicted and by the true pose (paper 4.1),
+/// for every prediction; the training loss is their sum.
+pub fn pose_losses(src: &Tensor, out: &PoseOutput, truth: &PoseTensors) -> Result<Vec<Tensor>> {
+    let want = truth.apply(src)?;
+    out.poses
+        .iter()
+        .map(|p| {
+            (p.apply(src)? - &want)?
+                .sqr()?
+                .sum(D::Minus1)?
+                .affine(1.0, 1e-12)?
+                .sqrt()?
+                .mean_all()
+        })
+        .collect()
+}
+
+/// The ground truth as tensors.
+pub fn truth_tensors(m: &[[f64; 4]; 4], dtype: DType) -> Result<PoseTensors> {
+    let r: Vec<f64> = (0..3).flat_map(|i| (0..3).map(move |j| m[i][j])).collect();
+    let t = vec![m[0][3], m[1][3], m[2][3]];
+    Ok(PoseTensors {
+        rotation: Tensor::from_vec(r, (3, 3), &Device::Cpu)?.to_dtype(dtype)?,
+        translation: Tensor::from_vec(t, (1, 3), &Device::Cpu)?.to_dtype(dtype)?,
+    })
+}
