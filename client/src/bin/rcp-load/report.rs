@@ -148,7 +148,7 @@ impl Report {
         s
     }
 
-    pub fn named_hists(&self) -> [(&'static str, &Histogram<u64>); 6] {
+    pub fn named_hists(&self) -> [(&'static str, &Histogram<u64>); 7] {
         let h = &self.hists;
         [
             ("latency", &h.latency),
@@ -157,6 +157,7 @@ impl Report {
             ("server_queue", &h.server_queue),
             ("server_model", &h.server_model),
             ("transport", &h.transport),
+            ("client_write", &h.client_write),
         ]
     }
 

@@ -49,6 +49,9 @@ pub struct Hists {
     /// Round trip minus the server's total: loaning, writing the points, the IPC hops and
     /// wake-ups in both directions.
     pub transport: Histogram<u64>,
+    /// The part of the transport spent before sending: loaning the request and writing both
+    /// clouds into it.
+    pub client_write: Histogram<u64>,
 }
 
 impl Hists {
@@ -60,6 +63,7 @@ impl Hists {
             server_queue: new_hist(),
             server_model: new_hist(),
             transport: new_hist(),
+            client_write: new_hist(),
         }
     }
 
@@ -69,7 +73,7 @@ impl Hists {
         }
     }
 
-    fn all(&self) -> [&Histogram<u64>; 6] {
+    fn all(&self) -> [&Histogram<u64>; 7] {
         [
             &self.latency,
             &self.round_trip,
@@ -77,10 +81,11 @@ impl Hists {
             &self.server_queue,
             &self.server_model,
             &self.transport,
+            &self.client_write,
         ]
     }
 
-    fn all_mut(&mut self) -> [&mut Histogram<u64>; 6] {
+    fn all_mut(&mut self) -> [&mut Histogram<u64>; 7] {
         [
             &mut self.latency,
             &mut self.round_trip,
@@ -88,6 +93,7 @@ impl Hists {
             &mut self.server_queue,
             &mut self.server_model,
             &mut self.transport,
+            &mut self.client_write,
         ]
     }
 }
@@ -233,7 +239,7 @@ pub fn run_client(
         let latency = done.duration_since(intended);
         let ok = outcome.is_ok();
         match &outcome {
-            Ok(server) => {
+            Ok((server, write)) => {
                 result.answered += 1;
                 result.ok += 1;
                 let round_trip = done.duration_since(began);
@@ -251,6 +257,7 @@ pub fn run_client(
                     Duration::from_micros(server.model_us as u64),
                 );
                 record(&mut h.transport, round_trip.saturating_sub(total));
+                record(&mut h.client_write, *write);
             }
             Err(ClientError::Refused(e)) => {
                 result.answered += 1;
@@ -287,7 +294,8 @@ fn one_request(
     client: &mut Client,
     plan: &Plan,
     pair: &Pair,
-) -> Result<rcp_proto::StageTimings, ClientError> {
+) -> Result<(rcp_proto::StageTimings, Duration), ClientError> {
+    let began = Instant::now();
     let mut loan = client.loan(
         plan.task,
         pair.source.len(),
@@ -297,14 +305,15 @@ fn one_request(
     let (source, target) = loan.clouds_mut();
     source.copy_from_slice(&pair.source);
     target.copy_from_slice(&pair.target);
+    let write = began.elapsed();
     let reply = loan.send()?;
     // Touch the reply where it lies so the read is part of the measurement.
     std::hint::black_box(reply.flow().last());
-    Ok(reply.header().timings)
+    Ok((reply.header().timings, write))
 }
 
 /// A daemon that is gone or full answers at once; pause briefly so a client does not spin.
-fn back_off(outcome: &Result<rcp_proto::StageTimings, ClientError>) {
+fn back_off<T>(outcome: &Result<T, ClientError>) {
     if let Err(e) = outcome
         && !matches!(e, ClientError::Refused(_) | ClientError::Timeout { .. })
     {
