@@ -347,6 +347,7 @@ pub fn generate(rng: &mut impl Rng, cfg: &LidarConfig) -> FlowDetail {
         );
         objects.push(SceneObject {
             mesh: Arc::new(shapes::car(rng)),
+            scale: [1.0; 3],
             pose1,
             pose2,
         });
@@ -370,6 +371,7 @@ pub fn generate(rng: &mut impl Rng, cfg: &LidarConfig) -> FlowDetail {
         );
         objects.push(SceneObject {
             mesh: Arc::new(pedestrian(rng)),
+            scale: [1.0; 3],
             pose1,
             pose2,
         });

@@ -74,11 +74,18 @@ pub struct FrameGeometry {
 }
 
 impl FrameGeometry {
-    pub fn push(&mut self, mesh: &Mesh, cam_from_object: &Isometry3<f64>, object: u32) {
+    /// Adds `mesh`, scaled per axis in its own frame, then placed by `cam_from_object`.
+    pub fn push(
+        &mut self,
+        mesh: &Mesh,
+        scale: [f32; 3],
+        cam_from_object: &Isometry3<f64>,
+        object: u32,
+    ) {
         let off = self.vertices.len() as u32;
         let iso: Isometry3<f32> = nalgebra::convert(*cam_from_object);
         self.vertices.extend(mesh.vertices.iter().map(|v| {
-            let p = iso * Point3::new(v[0], v[1], v[2]);
+            let p = iso * Point3::new(v[0] * scale[0], v[1] * scale[1], v[2] * scale[2]);
             [p.x, p.y, p.z]
         }));
         self.triangles.extend(
@@ -289,8 +296,8 @@ mod tests {
         let mut geo = FrameGeometry::default();
         let far = cuboid([0.0, 0.0, 10.0], [5.0, 5.0, 0.1]);
         let near = cuboid([0.0, 0.0, 4.0], [0.5, 0.5, 0.1]);
-        geo.push(&far, &Isometry3::identity(), 0);
-        geo.push(&near, &Isometry3::identity(), 1);
+        geo.push(&far, [1.0; 3], &Isometry3::identity(), 0);
+        geo.push(&near, [1.0; 3], &Isometry3::identity(), 1);
         let img = render(&cam, &geo);
         let (z, t) = img.at(32, 24);
         assert!((z - 3.9).abs() < 1e-3, "{z}");
@@ -311,7 +318,7 @@ mod tests {
         let mut geo = FrameGeometry::default();
         // Floor from behind the camera to far ahead.
         let floor = cuboid([0.0, -1.0, 5.0], [10.0, 0.01, 10.0]);
-        geo.push(&floor, &Isometry3::identity(), 0);
+        geo.push(&floor, [1.0; 3], &Isometry3::identity(), 0);
         let img = render(&cam, &geo);
         let hits = img.depth.iter().filter(|z| z.is_finite()).count();
         assert!(hits > 64 * 20, "{hits}");

@@ -21,6 +21,8 @@ pub const GROUND_Y: f32 = -1.4;
 #[derive(Debug, Clone)]
 pub struct SceneObject {
     pub mesh: Arc<Mesh>,
+    /// Per-axis scale applied in the object's frame (lets scenes share library meshes).
+    pub scale: [f32; 3],
     pub pose1: Isometry3<f64>,
     pub pose2: Isometry3<f64>,
 }
@@ -29,6 +31,7 @@ impl SceneObject {
     pub fn fixed(mesh: Arc<Mesh>, pose: Isometry3<f64>) -> Self {
         SceneObject {
             mesh,
+            scale: [1.0; 3],
             pose1: pose,
             pose2: pose,
         }
@@ -96,7 +99,7 @@ fn geometry(
     let mut g = FrameGeometry::default();
     for (k, o) in objects.iter().enumerate() {
         let pose = if second { o.pose2 } else { o.pose1 };
-        g.push(&o.mesh, &(cam_from_world * pose), k as u32);
+        g.push(&o.mesh, o.scale, &(cam_from_world * pose), k as u32);
     }
     g
 }

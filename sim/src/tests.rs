@@ -118,6 +118,7 @@ fn wall_and_occluder(occluder_x2: f64) -> (Vec<SceneObject>, Pinhole) {
         SceneObject::fixed(wall, Isometry3::identity()),
         SceneObject {
             mesh: occluder,
+            scale: [1.0; 3],
             pose1: Isometry3::from_parts(Translation3::new(-4.0, 0.0, 8.0), Default::default()),
             pose2: Isometry3::from_parts(
                 Translation3::new(occluder_x2, 0.0, 8.0),

@@ -165,7 +165,7 @@ pub fn generate<R: Rng>(
             r * rng.random_range(0.75..1.25),
             r * rng.random_range(0.75..1.25),
         ];
-        let mesh = Arc::new(mesh::scaled((*base).clone(), stretch));
+
         let pose1 = Isometry3::from_parts(
             Translation3::from(centre.cast::<f64>()),
             random_unit_quaternion(rng),
@@ -177,7 +177,8 @@ pub fn generate<R: Rng>(
             cfg.object_max_rotation_deg * motion_scale,
         );
         objects.push(SceneObject {
-            mesh,
+            mesh: base,
+            scale: stretch,
             pose1,
             pose2: motion * pose1,
         });

@@ -82,6 +82,9 @@ enum Command {
         seed: u64,
         #[arg(long)]
         out: PathBuf,
+        /// Directory of extra .ply/.obj meshes (as for `flow` and `pose`).
+        #[arg(long)]
+        meshes: Option<PathBuf>,
     },
     /// Times generation, one sample after another on one thread, and prints statistics.
     Bench {
@@ -91,6 +94,9 @@ enum Command {
         count: u64,
         #[arg(long, default_value_t = 1000)]
         seed: u64,
+        /// Directory of extra .ply/.obj meshes (as for `flow` and `pose`).
+        #[arg(long)]
+        meshes: Option<PathBuf>,
     },
 }
 
@@ -189,8 +195,18 @@ fn main() -> Result<()> {
                 start.elapsed().as_secs_f64()
             );
         }
-        Command::Preview { what, seed, out } => preview(what, seed, &out)?,
-        Command::Bench { what, count, seed } => bench(what, count, seed),
+        Command::Preview {
+            what,
+            seed,
+            out,
+            meshes,
+        } => preview(what, seed, &out, &config(meshes.as_deref())?)?,
+        Command::Bench {
+            what,
+            count,
+            seed,
+            meshes,
+        } => bench(what, count, seed, &config(meshes.as_deref())?),
     }
     Ok(())
 }
@@ -234,8 +250,7 @@ fn draw(
     Ok(())
 }
 
-fn preview(what: What, seed: u64, out: &Path) -> Result<()> {
-    let cfg = SimConfig::default();
+fn preview(what: What, seed: u64, out: &Path, cfg: &SimConfig) -> Result<()> {
     let green = RGBColor(20, 160, 60);
     let blue = RGBColor(30, 80, 220);
     let red = RGBColor(220, 40, 40);
@@ -246,7 +261,7 @@ fn preview(what: What, seed: u64, out: &Path) -> Result<()> {
             } else {
                 SceneKind::Lidar
             };
-            let d = generate_flow_detail(kind, seed, &cfg);
+            let d = generate_flow_detail(kind, seed, cfg);
             let s = &d.sample;
             let title = format!(
                 "{kind:?} seed {seed}: {} points (dropped: {} occluded, {} depth, {} ground)",
@@ -266,7 +281,7 @@ fn preview(what: What, seed: u64, out: &Path) -> Result<()> {
                 (xr, yr, [0.0, 36.0]),
             )?;
             if kind == SceneKind::Things {
-                camera_view(&out.with_extension("view.png"), &cfg, &s.pc1)?;
+                camera_view(&out.with_extension("view.png"), cfg, &s.pc1)?;
             }
         }
         What::PoseTrain | What::PoseVal => {
@@ -275,7 +290,7 @@ fn preview(what: What, seed: u64, out: &Path) -> Result<()> {
             } else {
                 ShapeSplit::Validation
             };
-            let d = generate_pose_detail(split, seed, &cfg);
+            let d = generate_pose_detail(split, seed, cfg);
             let iso: nalgebra::Isometry3<f32> = nalgebra::convert(d.transform);
             let moved: Vec<[f32; 3]> = d
                 .pair
@@ -327,8 +342,7 @@ fn camera_view(out: &Path, cfg: &SimConfig, pc1: &[[f32; 3]]) -> Result<()> {
     Ok(())
 }
 
-fn bench(what: What, count: u64, seed: u64) {
-    let cfg = SimConfig::default();
+fn bench(what: What, count: u64, seed: u64, cfg: &SimConfig) {
     let mut ms = Vec::new();
     let mut points = 0usize;
     let mut flow_sum = 0f64;
@@ -343,7 +357,7 @@ fn bench(what: What, count: u64, seed: u64) {
                 } else {
                     SceneKind::Lidar
                 };
-                let d = generate_flow_detail(kind, seed + i, &cfg);
+                let d = generate_flow_detail(kind, seed + i, cfg);
                 ms.push(t.elapsed().as_secs_f64() * 1e3);
                 points += d.sample.pc1.len();
                 for f in d.sample.flow() {
@@ -359,7 +373,7 @@ fn bench(what: What, count: u64, seed: u64) {
                 } else {
                     ShapeSplit::Validation
                 };
-                let d = generate_pose_detail(split, seed + i, &cfg);
+                let d = generate_pose_detail(split, seed + i, cfg);
                 ms.push(t.elapsed().as_secs_f64() * 1e3);
                 points += d.pair.src.len();
             }
