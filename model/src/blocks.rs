@@ -2,8 +2,9 @@
 //! PointNet++ set_conv. All tensors are channels-last: `[points, channels]`.
 
 use crate::Mode;
-use crate::ops::{col_sum, gather_max, group_max};
-use candle_core::{DType, Result, Tensor, Var};
+use crate::fused::{BiasAdd, BnAct, GatherSub, InverseIndex, column_stats};
+use crate::ops::{gather_max, group_max};
+use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 use std::sync::Arc;
 
@@ -47,7 +48,7 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = x.matmul(&self.weight.t()?)?;
         match &self.bias {
-            Some(b) => y.broadcast_add(b),
+            Some(b) => y.apply_op2(b, BiasAdd),
             None => Ok(y),
         }
     }
@@ -96,37 +97,61 @@ impl BatchNorm {
         Ok((scale, shift))
     }
 
-    pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        match mode {
+    /// Batch norm followed (with `relu`) by a ReLU, as one fused op.
+    pub fn forward_act(&self, x: &Tensor, mode: Mode, relu: bool) -> Result<Tensor> {
+        let x = x.contiguous()?;
+        let (mean, inv, batch_stats) = match mode {
             Mode::Eval => {
-                let scale =
-                    (&self.weight * (self.running_var.as_tensor() + BN_EPS)?.sqrt()?.recip()?)?;
-                let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
-                x.broadcast_mul(&scale)?.broadcast_add(&shift)
+                let rm = self
+                    .running_mean
+                    .as_tensor()
+                    .to_dtype(DType::F64)?
+                    .to_vec1::<f64>()?;
+                let rv = self
+                    .running_var
+                    .as_tensor()
+                    .to_dtype(DType::F64)?
+                    .to_vec1::<f64>()?;
+                (
+                    rm,
+                    rv.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect(),
+                    false,
+                )
             }
             Mode::Train => {
+                let (mean, var) = column_stats(&x)?;
                 let r = x.dim(0)?;
-                let mean = (col_sum(x)? / r as f64)?; // [1, C]
-                let xc = x.broadcast_sub(&mean)?;
-                let var = (col_sum(&xc.sqr()?)? / r as f64)?;
-                let inv = (var.clone() + BN_EPS)?.sqrt()?.recip()?;
-                let scale = inv.broadcast_mul(&self.weight)?;
-                let y = xc.broadcast_mul(&scale)?.broadcast_add(&self.bias)?;
-                // Running estimates: outside the graph.
+                // Running estimates (outside the graph): unbiased variance, momentum 0.1.
                 let unbiased = if r > 1 {
                     r as f64 / (r as f64 - 1.0)
                 } else {
                     1.0
                 };
+                let dt = self.running_mean.dtype();
+                let c = mean.len();
+                let m_t = Tensor::from_slice(&mean, c, &Device::Cpu)?.to_dtype(dt)?;
+                let v_t = Tensor::from_slice(&var, c, &Device::Cpu)?.to_dtype(dt)?;
                 let rm = ((self.running_mean.as_tensor() * (1.0 - BN_MOMENTUM))?
-                    + (mean.detach().squeeze(0)? * BN_MOMENTUM)?)?;
+                    + (m_t * BN_MOMENTUM)?)?;
                 let rv = ((self.running_var.as_tensor() * (1.0 - BN_MOMENTUM))?
-                    + (var.detach().squeeze(0)? * (BN_MOMENTUM * unbiased))?)?;
+                    + (v_t * (BN_MOMENTUM * unbiased))?)?;
                 self.running_mean.set(&rm)?;
                 self.running_var.set(&rv)?;
-                Ok(y)
+                let inv = var.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect();
+                (mean, inv, true)
             }
-        }
+        };
+        let op = BnAct {
+            mean: Arc::new(mean),
+            inv: Arc::new(inv),
+            relu,
+            batch_stats,
+        };
+        x.apply_op3(&self.weight, &self.bias, op)
+    }
+
+    pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        self.forward_act(x, mode, false)
     }
 }
 
@@ -137,17 +162,24 @@ impl BatchNorm {
 pub struct Group {
     pub idx: Arc<Vec<u32>>,
     pub idx_t: Tensor,
+    pub inverse: Arc<InverseIndex>,
+    /// points of the grouped cloud
+    pub n: usize,
     pub m: usize,
     pub k: usize,
 }
 
 impl Group {
-    pub fn new(idx: Vec<u32>, k: usize) -> Result<Self> {
-        let m = if k == 0 { 0 } else { idx.len() / k };
-        let idx_t = Tensor::from_slice(&idx, idx.len(), &candle_core::Device::Cpu)?;
+    /// `idx`: `[m*k]` indices into a cloud of `n` points.
+    pub fn new(idx: Vec<u32>, k: usize, n: usize) -> Result<Self> {
+        let m = idx.len().checked_div(k).unwrap_or(0);
+        let idx_t = Tensor::from_slice(&idx, idx.len(), &Device::Cpu)?;
+        let inverse = Arc::new(InverseIndex::new(&idx, n));
         Ok(Self {
             idx: Arc::new(idx),
             idx_t,
+            inverse,
+            n,
             m,
             k,
         })
@@ -156,7 +188,7 @@ impl Group {
     /// The first `k` neighbours of each centre (lists are sorted nearest first).
     pub fn prefix(&self, k: usize) -> Result<Self> {
         let k = k.min(self.k);
-        Self::new(crate::neighbors::prefix(&self.idx, self.k, k), k)
+        Self::new(crate::neighbors::prefix(&self.idx, self.k, k), k, self.n)
     }
 }
 
@@ -223,14 +255,18 @@ impl SetConv {
             return gather_max(&per_point, &group.idx, k)?.sub(&correction);
         }
         let c1 = first.out_dim();
+        let op = GatherSub {
+            idx: group.idx.clone(),
+            inverse: group.inverse.clone(),
+            k,
+        };
         let grouped = per_point
-            .index_select(&group.idx_t, 0)?
-            .reshape((m, k, c1))?
-            .broadcast_sub(&correction.unsqueeze(1)?)?
-            .reshape((m * k, c1))?;
-        let mut x = self.bns[0].forward(&grouped, mode)?.relu()?;
+            .contiguous()?
+            .apply_op2(&correction.contiguous()?, op)?;
+        debug_assert_eq!(grouped.dims(), &[m * k, c1]);
+        let mut x = self.bns[0].forward_act(&grouped, mode, true)?;
         for (conv, bn) in self.convs.iter().zip(&self.bns).skip(1) {
-            x = bn.forward(&conv.forward(&x)?, mode)?.relu()?;
+            x = bn.forward_act(&conv.forward(&x)?, mode, true)?;
         }
         group_max(&x, k)
     }

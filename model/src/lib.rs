@@ -23,10 +23,14 @@
 
 pub mod blocks;
 pub mod estimator;
+pub mod fused;
 pub mod neighbors;
 pub mod net;
 pub mod ops;
 pub mod weights;
+
+#[cfg(test)]
+mod tests;
 
 pub use estimator::RcpFlowEstimator;
 pub use net::{MAX_ITERATIONS, MAX_POINTS, MIN_POINTS, SceneFlowNet};

@@ -515,10 +515,12 @@ mod tests {
         let idx = [3, 4, 5, 6];
         let d2 = [0.5, 1.0, 16.0, 100.0];
         assert_eq!(clamp_to_radius(&idx, &d2, 4, 3.5), vec![3, 4, 3, 3]);
-        // a point with neighbours symmetric around it has zero curvature
+        // middle of 11 points on a line, 0.1 apart: self, 1..4 on both sides, and of the two at
+        // 0.5 the lower index (-0.5): offsets sum to -0.5, divided by 9
         let pts: Vec<[f32; 3]> = (-5..=5).map(|i| [i as f32 * 0.1, 0.0, 0.0]).collect();
         let c = curvature(&pts);
-        assert!(c[5].iter().all(|v| v.abs() < 1e-6));
+        assert!((c[5][0] + 0.5 / 9.0).abs() < 1e-6, "{:?}", c[5]);
+        assert!(c[5][1] == 0.0 && c[5][2] == 0.0);
         // the end point's neighbours all lie on one side: mean offset is positive in x
         assert!(c[0][0] > 0.0);
     }

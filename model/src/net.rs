@@ -28,7 +28,7 @@ fn level(n: usize, div: usize) -> usize {
 fn group(known: &[[f32; 3]], centres: &[[f32; 3]], k: usize) -> Result<Group> {
     let k = k.min(known.len());
     let (idx, _) = neighbors::knn(known, centres, k);
-    Group::new(idx, k)
+    Group::new(idx, k, known.len())
 }
 
 /// The two levels of the shared feature extractor of one cloud (full, 1/2, 1/4) with their
@@ -539,6 +539,7 @@ impl GruReg {
     }
 
     /// One GRU step on the original source's 1/4 level.
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         h: &Tensor,

@@ -96,7 +96,7 @@ impl CustomOp1 for GroupMax {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (r, c) = l.shape().dims2()?;
-        if self.k == 0 || r % self.k != 0 {
+        if self.k == 0 || !r.is_multiple_of(self.k) {
             bail!("group-max: {r} rows are not a multiple of k={}", self.k);
         }
         let m = r / self.k;
@@ -263,7 +263,7 @@ impl CustomOp1 for GatherMax {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (n, c) = l.shape().dims2()?;
-        if self.k == 0 || self.idx.len() % self.k != 0 {
+        if self.k == 0 || !self.idx.len().is_multiple_of(self.k) {
             bail!(
                 "gather-max: {} indices are not a multiple of k={}",
                 self.idx.len(),

@@ -1,0 +1,668 @@
+//! Fused CPU ops with hand-written backward passes for the hot paths of set_conv:
+//! batch norm + ReLU, gather + per-centre correction, and bias add.
+//!
+//! Written with candle's generic ops these cost a sum over the rows per broadcast in the
+//! backward pass (slow on CPU: a reduction over a non-last dimension) and several temporary
+//! tensors each; here each is one or two parallel passes. Column sums are accumulated in f64
+//! per fixed chunk of rows and added in chunk order, so results do not depend on scheduling.
+
+use candle_core::{
+    CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor, WithDType, bail,
+};
+use rayon::prelude::*;
+use std::sync::Arc;
+
+const ROW_CHUNK: usize = 512;
+
+fn contiguous<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
+    let data = s.as_slice::<T>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => bail!("{what}: input must be contiguous"),
+    }
+}
+
+/// Runs `f` on the contiguous data of a CPU tensor.
+fn with_data<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> R) -> Result<R> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    match &*s {
+        Storage::Cpu(cs) => Ok(f(contiguous::<T>(cs, l, "fused op")?)),
+        _ => bail!("fused ops run on the CPU only"),
+    }
+}
+
+/// Column sums over all rows of `f(row, acc)`: `f` adds row `r`'s contribution to `acc [c]`.
+fn column_sums(rows: usize, c: usize, f: impl Fn(usize, &mut [f64]) + Sync) -> Vec<f64> {
+    let chunks = rows.div_ceil(ROW_CHUNK);
+    let parts: Vec<Vec<f64>> = (0..chunks)
+        .into_par_iter()
+        .map(|ch| {
+            let mut acc = vec![0f64; c];
+            for r in ch * ROW_CHUNK..((ch + 1) * ROW_CHUNK).min(rows) {
+                f(r, &mut acc);
+            }
+            acc
+        })
+        .collect();
+    let mut out = vec![0f64; c];
+    for p in parts {
+        for (o, v) in out.iter_mut().zip(p) {
+            *o += v;
+        }
+    }
+    out
+}
+
+/// Per-column mean and biased variance of a `[R, C]` tensor (f64).
+pub fn column_stats(x: &Tensor) -> Result<(Vec<f64>, Vec<f64>)> {
+    let (r, c) = x.dims2()?;
+    let go = |mean_var: (Vec<f64>, Vec<f64>)| mean_var;
+    macro_rules! stats {
+        ($t:ty) => {
+            with_data::<$t, _>(x, |d| {
+                let s = column_sums(r, c, |row, acc| {
+                    for (a, v) in acc.iter_mut().zip(&d[row * c..(row + 1) * c]) {
+                        *a += v.to_f64();
+                    }
+                });
+                let mean: Vec<f64> = s.iter().map(|v| v / r as f64).collect();
+                let s2 = column_sums(r, c, |row, acc| {
+                    for ((a, v), m) in acc.iter_mut().zip(&d[row * c..(row + 1) * c]).zip(&mean) {
+                        let dv = v.to_f64() - m;
+                        *a += dv * dv;
+                    }
+                });
+                go((mean, s2.iter().map(|v| v / r as f64).collect()))
+            })
+        };
+    }
+    match x.dtype() {
+        candle_core::DType::F32 => stats!(f32),
+        candle_core::DType::F64 => stats!(f64),
+        d => bail!("column_stats: unsupported dtype {d:?}"),
+    }
+}
+
+/// `y = act((x - mean) * inv * gamma + beta)` over `[R, C]` with per-column `mean`, `inv`.
+/// `batch_stats`: the statistics were computed from `x` itself (training), so the backward pass
+/// goes through them; otherwise they are constants (running estimates).
+#[derive(Clone, Debug)]
+pub struct BnAct {
+    pub mean: Arc<Vec<f64>>,
+    pub inv: Arc<Vec<f64>>,
+    pub relu: bool,
+    pub batch_stats: bool,
+}
+
+fn bn_fwd<T: WithDType>(x: &[T], g: &[T], b: &[T], op: &BnAct) -> Vec<T> {
+    let c = g.len();
+    let scale: Vec<f64> = (0..c).map(|j| op.inv[j] * g[j].to_f64()).collect();
+    let shift: Vec<f64> = (0..c)
+        .map(|j| b[j].to_f64() - op.mean[j] * scale[j])
+        .collect();
+    let scale_t: Vec<T> = scale.iter().map(|&v| T::from_f64(v)).collect();
+    let shift_t: Vec<T> = shift.iter().map(|&v| T::from_f64(v)).collect();
+    let mut y = vec![T::zero(); x.len()];
+    y.par_chunks_mut(c * 64)
+        .zip(x.par_chunks(c * 64))
+        .for_each(|(yo, xi)| {
+            for (yr, xr) in yo.chunks_mut(c).zip(xi.chunks(c)) {
+                for j in 0..c {
+                    let v = xr[j] * scale_t[j] + shift_t[j];
+                    yr[j] = if op.relu && v < T::zero() {
+                        T::zero()
+                    } else {
+                        v
+                    };
+                }
+            }
+        });
+    y
+}
+
+impl CustomOp3 for BnAct {
+    fn name(&self) -> &'static str {
+        "bn-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, c) = l1.shape().dims2()?;
+        if l2.shape().elem_count() != c || l3.shape().elem_count() != c || self.mean.len() != c {
+            bail!(
+                "bn-act: {c} channels but parameters of {} / {}",
+                l2.shape().elem_count(),
+                self.mean.len()
+            );
+        }
+        let out = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(bn_fwd(
+                contiguous::<f32>(s1, l1, "bn-act")?,
+                contiguous::<f32>(s2, l2, "bn-act")?,
+                contiguous::<f32>(s3, l3, "bn-act")?,
+                self,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(bn_fwd(
+                contiguous::<f64>(s1, l1, "bn-act")?,
+                contiguous::<f64>(s2, l2, "bn-act")?,
+                contiguous::<f64>(s3, l3, "bn-act")?,
+                self,
+            )),
+            _ => bail!("bn-act: only f32 and f64 are supported"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        _beta: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (r, c) = x.dims2()?;
+        let (x, res, grad, gamma) = (
+            x.contiguous()?,
+            res.contiguous()?,
+            grad.contiguous()?,
+            gamma.contiguous()?,
+        );
+        let (sx, lx) = x.storage_and_layout();
+        let (sy, ly) = res.storage_and_layout();
+        let (sg, lg) = grad.storage_and_layout();
+        let (sgam, lgam) = gamma.storage_and_layout();
+        let (Storage::Cpu(sx), Storage::Cpu(sy), Storage::Cpu(sg), Storage::Cpu(sgam)) =
+            (&*sx, &*sy, &*sg, &*sgam)
+        else {
+            bail!("bn-act runs on the CPU only")
+        };
+        let dev = x.device();
+        macro_rules! go {
+            ($t:ty) => {{
+                let (dx, dgamma, dbeta) = bn_bwd::<$t>(
+                    contiguous(sx, lx, "bn-act")?,
+                    contiguous(sy, ly, "bn-act")?,
+                    contiguous(sg, lg, "bn-act")?,
+                    contiguous(sgam, lgam, "bn-act")?,
+                    self,
+                );
+                let cast = |v: Vec<f64>| v.into_iter().map(<$t>::from_f64).collect::<Vec<$t>>();
+                Ok((
+                    Some(Tensor::from_vec(dx, (r, c), dev)?),
+                    Some(Tensor::from_vec(cast(dgamma), c, dev)?),
+                    Some(Tensor::from_vec(cast(dbeta), c, dev)?),
+                ))
+            }};
+        }
+        match x.dtype() {
+            candle_core::DType::F32 => go!(f32),
+            candle_core::DType::F64 => go!(f64),
+            d => bail!("bn-act bwd: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+/// Backward of [`BnAct`]: returns (dx, dgamma, dbeta). With `g'` the gradient masked by the
+/// ReLU and `xh = (x - mean) inv`: dbeta = sum g', dgamma = sum g' xh, and with batch
+/// statistics dx = gamma inv (g' - dbeta/R - xh dgamma/R), which is `A g' + B x + C` per column.
+fn bn_bwd<T: WithDType>(
+    x: &[T],
+    y: &[T],
+    g: &[T],
+    gamma: &[T],
+    op: &BnAct,
+) -> (Vec<T>, Vec<f64>, Vec<f64>) {
+    let c = gamma.len();
+    let r = x.len() / c;
+    let relu = op.relu;
+    let zero = T::zero();
+    let masked = |i: usize| if relu && y[i] <= zero { zero } else { g[i] };
+    // chunk-local sums in T (at most ROW_CHUNK rows), combined in f64
+    let chunks = r.div_ceil(ROW_CHUNK);
+    let parts: Vec<Vec<f64>> = (0..chunks)
+        .into_par_iter()
+        .map(|ch| {
+            let mut sg = vec![zero; c];
+            let mut sgx = vec![zero; c];
+            for row in ch * ROW_CHUNK..((ch + 1) * ROW_CHUNK).min(r) {
+                for j in 0..c {
+                    let i = row * c + j;
+                    let gm = masked(i);
+                    sg[j] += gm;
+                    sgx[j] += gm * x[i];
+                }
+            }
+            sg.iter().chain(sgx.iter()).map(|v| v.to_f64()).collect()
+        })
+        .collect();
+    let mut sums = vec![0f64; 2 * c];
+    for p in parts {
+        for (s, v) in sums.iter_mut().zip(p) {
+            *s += v;
+        }
+    }
+    let (sg, sgx_raw) = sums.split_at(c);
+    let dbeta = sg.to_vec();
+    let dgamma: Vec<f64> = (0..c)
+        .map(|j| op.inv[j] * (sgx_raw[j] - op.mean[j] * sg[j]))
+        .collect();
+    let rf = r as f64;
+    let mut a = vec![zero; c];
+    let mut b = vec![zero; c];
+    let mut cc = vec![zero; c];
+    for j in 0..c {
+        let k = gamma[j].to_f64() * op.inv[j];
+        a[j] = T::from_f64(k);
+        if op.batch_stats {
+            let bj = -k * op.inv[j] * dgamma[j] / rf;
+            b[j] = T::from_f64(bj);
+            cc[j] = T::from_f64(-k * dbeta[j] / rf - bj * op.mean[j]);
+        }
+    }
+    let mut dx = vec![zero; x.len()];
+    dx.par_chunks_mut(c * 64).enumerate().for_each(|(ci, out)| {
+        let base = ci * 64 * c;
+        for (o, i) in out.iter_mut().zip(base..) {
+            let j = i % c;
+            *o = a[j] * masked(i) + b[j] * x[i] + cc[j];
+        }
+    });
+    (dx, dgamma, dbeta)
+}
+
+/// Inverse of a neighbour list: for every point of the grouped cloud, the flat positions
+/// `m*k + j` that refer to it (CSR), so that scatter-adds become parallel gathers.
+#[derive(Clone, Debug)]
+pub struct InverseIndex {
+    pub offsets: Vec<u32>,
+    pub rows: Vec<u32>,
+}
+
+impl InverseIndex {
+    pub fn new(idx: &[u32], n: usize) -> Self {
+        let mut offsets = vec![0u32; n + 1];
+        for &i in idx {
+            offsets[i as usize + 1] += 1;
+        }
+        for i in 0..n {
+            offsets[i + 1] += offsets[i];
+        }
+        let mut fill = offsets.clone();
+        let mut rows = vec![0u32; idx.len()];
+        for (pos, &i) in idx.iter().enumerate() {
+            rows[fill[i as usize] as usize] = pos as u32;
+            fill[i as usize] += 1;
+        }
+        Self { offsets, rows }
+    }
+}
+
+/// `out[m*k + j] = x[idx[m*k + j]] - corr[m]`: `x [N, C]`, `corr [M, C]` -> `[M*k, C]`.
+#[derive(Clone, Debug)]
+pub struct GatherSub {
+    pub idx: Arc<Vec<u32>>,
+    pub inverse: Arc<InverseIndex>,
+    pub k: usize,
+}
+
+fn gather_sub_fwd<T: WithDType>(x: &[T], corr: &[T], c: usize, idx: &[u32], k: usize) -> Vec<T> {
+    let mut out = vec![T::zero(); idx.len() * c];
+    out.par_chunks_mut(k * c).enumerate().for_each(|(m, o)| {
+        let cr = &corr[m * c..(m + 1) * c];
+        for (j, orow) in o.chunks_mut(c).enumerate() {
+            let src = idx[m * k + j] as usize;
+            let xr = &x[src * c..(src + 1) * c];
+            for q in 0..c {
+                orow[q] = xr[q] - cr[q];
+            }
+        }
+    });
+    out
+}
+
+impl CustomOp2 for GatherSub {
+    fn name(&self) -> &'static str {
+        "gather-sub"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, c) = l1.shape().dims2()?;
+        let (m, c2) = l2.shape().dims2()?;
+        if c != c2 || m * self.k != self.idx.len() || self.inverse.offsets.len() != n + 1 {
+            bail!(
+                "gather-sub: shapes [{n},{c}] / [{m},{c2}] do not fit {} indices with k={}",
+                self.idx.len(),
+                self.k
+            );
+        }
+        let out = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(gather_sub_fwd(
+                contiguous::<f32>(s1, l1, "gather-sub")?,
+                contiguous::<f32>(s2, l2, "gather-sub")?,
+                c,
+                &self.idx,
+                self.k,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(gather_sub_fwd(
+                contiguous::<f64>(s1, l1, "gather-sub")?,
+                contiguous::<f64>(s2, l2, "gather-sub")?,
+                c,
+                &self.idx,
+                self.k,
+            )),
+            _ => bail!("gather-sub: only f32 and f64 are supported"),
+        };
+        Ok((out, Shape::from((m * self.k, c))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        corr: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, c) = x.dims2()?;
+        let m = corr.dim(0)?;
+        let k = self.k;
+        macro_rules! go {
+            ($t:ty) => {{
+                let (dx, dc) = with_data::<$t, _>(grad, |g| {
+                    let mut dx = vec![(0.0 as $t); n * c];
+                    let inv = &self.inverse;
+                    dx.par_chunks_mut(c * 16).enumerate().for_each(|(ci, out)| {
+                        for (rr, orow) in out.chunks_mut(c).enumerate() {
+                            let p = ci * 16 + rr;
+                            for &pos in
+                                &inv.rows[inv.offsets[p] as usize..inv.offsets[p + 1] as usize]
+                            {
+                                let gr = &g[pos as usize * c..(pos as usize + 1) * c];
+                                for q in 0..c {
+                                    orow[q] += gr[q];
+                                }
+                            }
+                        }
+                    });
+                    let mut dc = vec![(0.0 as $t); m * c];
+                    dc.par_chunks_mut(c).enumerate().for_each(|(mi, orow)| {
+                        for j in 0..k {
+                            let gr = &g[(mi * k + j) * c..(mi * k + j + 1) * c];
+                            for q in 0..c {
+                                orow[q] -= gr[q];
+                            }
+                        }
+                    });
+                    (dx, dc)
+                })?;
+                Ok((
+                    Some(Tensor::from_vec(dx, (n, c), x.device())?),
+                    Some(Tensor::from_vec(dc, (m, c), x.device())?),
+                ))
+            }};
+        }
+        match x.dtype() {
+            candle_core::DType::F32 => go!(f32),
+            candle_core::DType::F64 => go!(f64),
+            d => bail!("gather-sub bwd: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+/// `y = x + b` for `x [R, C]`, `b [C]`, with the bias gradient as a parallel column sum.
+#[derive(Clone, Copy, Debug)]
+pub struct BiasAdd;
+
+fn bias_fwd<T: WithDType>(x: &[T], b: &[T]) -> Vec<T> {
+    let c = b.len();
+    let mut y = x.to_vec();
+    y.par_chunks_mut(c * 64).for_each(|o| {
+        for row in o.chunks_mut(c) {
+            for (v, bb) in row.iter_mut().zip(b) {
+                *v += *bb;
+            }
+        }
+    });
+    y
+}
+
+impl CustomOp2 for BiasAdd {
+    fn name(&self) -> &'static str {
+        "bias-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, c) = l1.shape().dims2()?;
+        if l2.shape().elem_count() != c {
+            bail!(
+                "bias-add: {c} columns but a bias of {}",
+                l2.shape().elem_count()
+            );
+        }
+        let out = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(bias_fwd(
+                contiguous::<f32>(s1, l1, "bias-add")?,
+                contiguous::<f32>(s2, l2, "bias-add")?,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(bias_fwd(
+                contiguous::<f64>(s1, l1, "bias-add")?,
+                contiguous::<f64>(s2, l2, "bias-add")?,
+            )),
+            _ => bail!("bias-add: only f32 and f64 are supported"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (r, c) = grad.dims2()?;
+        macro_rules! go {
+            ($t:ty) => {{
+                let s = with_data::<$t, _>(grad, |g| {
+                    column_sums(r, c, |row, acc| {
+                        for (a, v) in acc.iter_mut().zip(&g[row * c..(row + 1) * c]) {
+                            *a += v.to_f64();
+                        }
+                    })
+                })?;
+                let db = Tensor::from_vec(
+                    s.iter().map(|&v| <$t>::from_f64(v)).collect::<Vec<_>>(),
+                    b.shape(),
+                    b.device(),
+                )?;
+                Ok((Some(grad.clone()), Some(db)))
+            }};
+        }
+        match grad.dtype() {
+            candle_core::DType::F32 => go!(f32),
+            candle_core::DType::F64 => go!(f64),
+            d => bail!("bias-add bwd: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn num_grad(f: &dyn Fn(&Tensor) -> Result<f64>, x: &Tensor) -> Result<Vec<f64>> {
+        let v = x.flatten_all()?.to_vec1::<f64>()?;
+        let mut out = Vec::new();
+        for i in 0..v.len() {
+            let mut p = v.clone();
+            p[i] += 1e-6;
+            let mut m = v.clone();
+            m[i] -= 1e-6;
+            let fp = f(&Tensor::from_vec(p, x.shape(), &Device::Cpu)?)?;
+            let fm = f(&Tensor::from_vec(m, x.shape(), &Device::Cpu)?)?;
+            out.push((fp - fm) / 2e-6);
+        }
+        Ok(out)
+    }
+
+    #[test]
+    fn bn_act_train_matches_unfused_and_finite_differences() -> Result<()> {
+        let dev = Device::Cpu;
+        let xs: Vec<f64> = (0..40)
+            .map(|i| ((i * 37 % 17) as f64 - 8.0) * 0.3)
+            .collect();
+        let x = Var::from_vec(xs, (10, 4), &dev)?;
+        let gamma = Var::from_vec(vec![1.0, -0.5, 2.0, 0.7], 4, &dev)?;
+        let beta = Var::from_vec(vec![0.1, 0.0, -0.3, 0.2], 4, &dev)?;
+        let w = Tensor::from_vec(
+            (0..40).map(|i| (i as f64 * 0.77).sin()).collect::<Vec<_>>(),
+            (10, 4),
+            &dev,
+        )?;
+        let fused = |x: &Tensor, g: &Tensor, b: &Tensor| -> Result<Tensor> {
+            let (mean, var) = column_stats(x)?;
+            let inv = var.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
+            x.apply_op3(
+                g,
+                b,
+                BnAct {
+                    mean: Arc::new(mean),
+                    inv: Arc::new(inv),
+                    relu: true,
+                    batch_stats: true,
+                },
+            )
+        };
+        let unfused = |x: &Tensor| -> Result<Tensor> {
+            let mean = x.mean_keepdim(0)?;
+            let xc = x.broadcast_sub(&mean)?;
+            let var = xc.sqr()?.mean_keepdim(0)?;
+            xc.broadcast_div(&(var + 1e-5)?.sqrt()?)?
+                .broadcast_mul(gamma.as_tensor())?
+                .broadcast_add(beta.as_tensor())?
+                .relu()
+        };
+        let y = fused(x.as_tensor(), gamma.as_tensor(), beta.as_tensor())?;
+        let yr = unfused(x.as_tensor())?;
+        let diff = (&y - &yr)?.abs()?.max_all()?.to_scalar::<f64>()?;
+        assert!(diff < 1e-12, "forward differs by {diff}");
+        let grads = (&y * &w)?.sum_all()?.backward()?;
+        let loss = |xx: &Tensor| -> Result<f64> {
+            (fused(xx, gamma.as_tensor(), beta.as_tensor())? * &w)?
+                .sum_all()?
+                .to_scalar::<f64>()
+        };
+        let ng = num_grad(&loss, x.as_tensor())?;
+        let ag = grads
+            .get(x.as_tensor())
+            .unwrap()
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        for (a, n) in ag.iter().zip(&ng) {
+            assert!((a - n).abs() < 1e-5, "dx {a} vs {n}");
+        }
+        let lg = |gg: &Tensor| -> Result<f64> {
+            (fused(x.as_tensor(), gg, beta.as_tensor())? * &w)?
+                .sum_all()?
+                .to_scalar::<f64>()
+        };
+        let ng = num_grad(&lg, gamma.as_tensor())?;
+        let ag = grads.get(gamma.as_tensor()).unwrap().to_vec1::<f64>()?;
+        for (a, n) in ag.iter().zip(&ng) {
+            assert!((a - n).abs() < 1e-5, "dgamma {a} vs {n}");
+        }
+        let lb = |bb: &Tensor| -> Result<f64> {
+            (fused(x.as_tensor(), gamma.as_tensor(), bb)? * &w)?
+                .sum_all()?
+                .to_scalar::<f64>()
+        };
+        let ng = num_grad(&lb, beta.as_tensor())?;
+        let ag = grads.get(beta.as_tensor()).unwrap().to_vec1::<f64>()?;
+        for (a, n) in ag.iter().zip(&ng) {
+            assert!((a - n).abs() < 1e-5, "dbeta {a} vs {n}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn gather_sub_and_bias_add_gradients() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_vec(
+            (0..15).map(|i| i as f64 * 0.1).collect::<Vec<_>>(),
+            (5, 3),
+            &dev,
+        )?;
+        let corr = Var::from_vec(
+            (0..6).map(|i| i as f64 * -0.2).collect::<Vec<_>>(),
+            (2, 3),
+            &dev,
+        )?;
+        let idx = vec![0u32, 4, 4, 1, 2, 0];
+        let op = GatherSub {
+            inverse: Arc::new(InverseIndex::new(&idx, 5)),
+            idx: Arc::new(idx.clone()),
+            k: 3,
+        };
+        let y = x.as_tensor().apply_op2(corr.as_tensor(), op)?;
+        let it = Tensor::from_vec(idx, 6, &dev)?;
+        let yr = x
+            .as_tensor()
+            .index_select(&it, 0)?
+            .reshape((2, 3, 3))?
+            .broadcast_sub(&corr.as_tensor().unsqueeze(1)?)?
+            .reshape((6, 3))?;
+        assert_eq!(y.to_vec2::<f64>()?, yr.to_vec2::<f64>()?);
+        let w = Tensor::from_vec(
+            (0..18).map(|i| (i as f64).cos()).collect::<Vec<_>>(),
+            (6, 3),
+            &dev,
+        )?;
+        let g1 = (&y * &w)?.sum_all()?.backward()?;
+        let g2 = (&yr * &w)?.sum_all()?.backward()?;
+        for v in [x.as_tensor(), corr.as_tensor()] {
+            let a = g1.get(v).unwrap().to_vec2::<f64>()?;
+            let b = g2.get(v).unwrap().to_vec2::<f64>()?;
+            for (ra, rb) in a.iter().zip(&b) {
+                for (p, q) in ra.iter().zip(rb) {
+                    assert!((p - q).abs() < 1e-12);
+                }
+            }
+        }
+        let b = Var::from_vec(vec![1.0, 2.0, 3.0], 3, &dev)?;
+        let y = x.as_tensor().apply_op2(b.as_tensor(), BiasAdd)?;
+        assert_eq!(
+            y.to_vec2::<f64>()?,
+            x.as_tensor()
+                .broadcast_add(b.as_tensor())?
+                .to_vec2::<f64>()?
+        );
+        let g = (y * &w.narrow(0, 0, 5)?)?.sum_all()?.backward()?;
+        let db = g.get(b.as_tensor()).unwrap().to_vec1::<f64>()?;
+        let expect = w.narrow(0, 0, 5)?.sum(0)?.to_vec1::<f64>()?;
+        for (p, q) in db.iter().zip(&expect) {
+            assert!((p - q).abs() < 1e-12);
+        }
+        Ok(())
+    }
+}
