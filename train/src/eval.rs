@@ -68,6 +68,10 @@ impl EvalSource {
 #[derive(Debug, Clone)]
 pub struct EvalOptions {
     pub iterations: usize,
+    /// Run the batch norms on each cloud's own statistics (Mode::Train) instead of the running
+    /// estimates: a diagnostic for a train/eval gap (it also moves the in-memory running
+    /// estimates, which evaluation never saves).
+    pub batch_stats: bool,
     pub points: usize,
     pub icp: IcpParams,
     pub pictures: Option<PathBuf>,
@@ -110,13 +114,15 @@ pub fn predict(
     net: &SceneFlowNet,
     pair: &Pair,
     iterations: usize,
+    mode: Mode,
 ) -> Result<Vec<[f32; 3]>, TrainError> {
     let preds = net.forward(
         &to_tensor(&pair.src)?,
         &to_tensor(&pair.tgt)?,
         iterations,
-        Mode::Eval,
+        mode,
     )?;
+    let preds: Vec<Tensor> = preds.into_iter().map(|t| t.detach()).collect();
     let last = preds
         .last()
         .expect("the network returns at least one prediction");
@@ -169,7 +175,12 @@ pub fn evaluate_pair(
     opts: &EvalOptions,
 ) -> Result<PairResult, TrainError> {
     let t0 = Instant::now();
-    let flow = predict(net, pair, opts.iterations)?;
+    let mode = if opts.batch_stats {
+        Mode::Train
+    } else {
+        Mode::Eval
+    };
+    let flow = predict(net, pair, opts.iterations, mode)?;
     let model_seconds = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let icp = icp_flow(pair, &opts.icp);

@@ -403,6 +403,86 @@ impl Trainer {
         Ok(by_kind.into_iter().map(|(k, a)| (k, a.mean())).collect())
     }
 
+    /// Re-estimates the batch norms' running statistics at the evaluation setting: `count`
+    /// training-distribution pairs (no augmentation) of `points` points at `iterations` run in
+    /// Mode::Train without a backward pass; after each pair the running estimates (an EMA over
+    /// the last updates) are snapshotted, and their mean over all but the first `burn_in`
+    /// snapshots is kept. This removes the noise of batch-one EMAs and the shift between the
+    /// training resolution and the evaluation one. The optimiser state is not touched.
+    pub fn recalibrate_batch_norm(
+        &mut self,
+        count: usize,
+        points: usize,
+        iterations: usize,
+    ) -> Result<(), TrainError> {
+        let burn_in = (count / 4).min(4);
+        let stats: Vec<(String, Var)> = {
+            let data = self.varmap.data().lock().expect("VarMap mutex poisoned");
+            let mut v: Vec<(String, Var)> = data
+                .iter()
+                .filter(|(n, _)| n.ends_with(".running_mean") || n.ends_with(".running_var"))
+                .map(|(n, v)| (n.clone(), v.clone()))
+                .collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let mut sums: Vec<Option<Tensor>> = vec![None; stats.len()];
+        let mut used = 0usize;
+        for i in 0..count as u64 {
+            // A seed range no training step reaches (steps are far below 2^62).
+            let seed = training_seed(self.cfg.seed, (1 << 62) + i, 0);
+            let (sample, _) = self.source.sample(seed)?;
+            if sample.pc1.len() < rcp_model::MIN_POINTS {
+                continue;
+            }
+            let pair = draw_pair(&sample, points, seed);
+            let src = points_tensor(&pair.src)?;
+            let tgt = points_tensor(&pair.tgt)?;
+            drop(self.net.forward(&src, &tgt, iterations, Mode::Train)?);
+            if (i as usize) < burn_in {
+                continue;
+            }
+            used += 1;
+            for (sum, (_, var)) in sums.iter_mut().zip(&stats) {
+                let t = var.as_tensor().detach();
+                *sum = Some(match sum.take() {
+                    None => t,
+                    Some(s) => (s + t)?,
+                });
+            }
+        }
+        if used == 0 {
+            return Err(TrainError::Config(format!(
+                "batch-norm recalibration needs more than {burn_in} pairs"
+            )));
+        }
+        for (sum, (_, var)) in sums.into_iter().zip(&stats) {
+            if let Some(s) = sum {
+                var.set(&(s / used as f64)?)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the network alone in the shipped format, with the training step in the metadata.
+    pub fn export_weights(&self, path: &Path, note: &str) -> Result<(), TrainError> {
+        let extra: HashMap<String, String> = [
+            ("training_step".to_string(), self.step.to_string()),
+            ("training_points".to_string(), self.cfg.points.to_string()),
+            (
+                "training_iterations".to_string(),
+                self.cfg.iterations.to_string(),
+            ),
+            ("training_note".to_string(), note.to_string()),
+        ]
+        .into_iter()
+        .collect();
+        if let Some(parent) = path.parent() {
+            fs::create_dir_all(parent).map_err(io_err(parent))?;
+        }
+        rcp_model::save_weights(&self.varmap, &self.model_cfg, path, &extra).map_err(model_err)
+    }
+
     /// Writes the checkpoint atomically (a new folder renamed over the old one).
     pub fn save_checkpoint(&self) -> Result<PathBuf, TrainError> {
         let dir = checkpoint_dir(&self.run_dir);

@@ -50,6 +50,9 @@ struct Args {
     icp_max_distance: Option<f32>,
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Diagnostic: batch norms use each cloud's own statistics instead of the running ones.
+    #[arg(long)]
+    bn_batch_stats: bool,
     /// One PNG per pair (bird's-eye and front view, and the error).
     #[arg(long)]
     pictures: Option<PathBuf>,
@@ -99,6 +102,7 @@ fn main() -> anyhow::Result<()> {
     }
     let opts = EvalOptions {
         iterations: a.iters,
+        batch_stats: a.bn_batch_stats,
         points: a.points,
         icp,
         pictures: a.pictures.clone(),

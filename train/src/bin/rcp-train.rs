@@ -84,6 +84,19 @@ struct Args {
     /// Start from these weights instead of a seeded random initialisation.
     #[arg(long)]
     init_weights: Option<PathBuf>,
+    /// Do not train: write the run's latest checkpoint weights to this file (the shipped
+    /// format) and exit.
+    #[arg(long)]
+    export: Option<PathBuf>,
+    /// With --export: first re-estimate the batch-norm running statistics on this many pairs.
+    #[arg(long, default_value_t = 0)]
+    recalibrate_bn: usize,
+    /// Points per cloud for the recalibration (the evaluation setting).
+    #[arg(long, default_value_t = 8192)]
+    recalibrate_points: usize,
+    /// Iterations for the recalibration.
+    #[arg(long, default_value_t = 7)]
+    recalibrate_iterations: usize,
 }
 
 fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
@@ -132,6 +145,36 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let run_dir = args.runs_dir.join(&args.name);
+    if let Some(out) = &args.export {
+        let mut trainer = Trainer::resume(&run_dir, |_| {})
+            .with_context(|| format!("loading {}", run_dir.display()))?;
+        let note = if args.recalibrate_bn > 0 {
+            let t = Instant::now();
+            trainer.recalibrate_batch_norm(
+                args.recalibrate_bn,
+                args.recalibrate_points,
+                args.recalibrate_iterations,
+            )?;
+            eprintln!(
+                "batch-norm statistics re-estimated on {} pairs of {} points in {:.0} s",
+                args.recalibrate_bn,
+                args.recalibrate_points,
+                t.elapsed().as_secs_f64()
+            );
+            format!(
+                "run {}, batch norms re-estimated on {} pairs x {} points, {} iterations",
+                args.name,
+                args.recalibrate_bn,
+                args.recalibrate_points,
+                args.recalibrate_iterations
+            )
+        } else {
+            format!("run {}", args.name)
+        };
+        trainer.export_weights(out, &note)?;
+        eprintln!("wrote {} (step {})", out.display(), trainer.step());
+        return Ok(());
+    }
     let mut trainer = if args.resume {
         Trainer::resume(&run_dir, |c| {
             if let Some(m) = args.max_steps {
