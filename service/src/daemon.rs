@@ -2,16 +2,16 @@
 //!
 //! The receive loop takes every request off the iceoryx2 server, checks its header (O(1)) and
 //! answers the cheap tasks (info, stats, any refusal) itself, so a ping is never stuck behind a
-//! slow estimate. Flow and pose requests go to the workers through a bounded queue; when it is
-//! full the request is refused with `Overloaded` at once.
+//! slow estimate. Flow and pose requests go to the workers through a bounded queue that is fair
+//! across clients ([`crate::scheduler`]); when it is full a request is refused with `Overloaded`
+//! at once.
 //!
 //! With the thread-safe iceoryx2 flavour an `ActiveRequest` is `Send`, so the queue carries the
 //! request itself: the worker reads the points where the client wrote them and writes the flow
 //! into the loaned response. No point buffer is copied on the daemon side.
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
-use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -27,6 +27,7 @@ use rcp_proto::{
 use tracing::{debug, info, info_span, warn};
 
 use crate::estimator::{self, Estimator, EstimatorKind, EstimatorOptions};
+use crate::scheduler::{Admission, FairQueue};
 
 type Request = ActiveRequest<Ipc, [f32], RequestHeader, [f32], ResponseHeader>;
 type RcpServer = Server<Ipc, [f32], RequestHeader, [f32], ResponseHeader>;
@@ -64,7 +65,6 @@ pub enum DaemonError {
 struct Counters {
     served_ok: AtomicU64,
     errors: [AtomicU64; rcp_proto::ERROR_SLOTS],
-    queue_depth: AtomicU32,
     busy_workers: AtomicU32,
 }
 
@@ -160,12 +160,11 @@ pub fn run(
         started: Instant::now(),
     });
 
-    let (queue, jobs) = sync_channel::<Job>(config.queue_capacity);
-    let jobs = Arc::new(Mutex::new(jobs));
+    let queue = Arc::new(FairQueue::<Job>::new(config.queue_capacity));
     let mut workers: Vec<JoinHandle<()>> = Vec::with_capacity(config.workers);
     for index in 0..config.workers {
         let notifier = make_notifier()?;
-        let jobs = Arc::clone(&jobs);
+        let jobs = Arc::clone(&queue);
         let shared = Arc::clone(&shared);
         workers.push(
             std::thread::Builder::new()
@@ -199,7 +198,7 @@ pub fn run(
     );
 
     // Close the queue: workers finish what was accepted, then exit.
-    drop(queue);
+    queue.close();
     for w in workers {
         let _ = w.join();
     }
@@ -257,7 +256,7 @@ fn receive_loop(
     server: &RcpServer,
     wakeup: &iceoryx2::port::listener::Listener<Ipc>,
     notifier: &Notifier<Ipc>,
-    queue: &SyncSender<Job>,
+    queue: &FairQueue<Job>,
     shared: &Shared,
     limits: &Limits,
     stop: &AtomicBool,
@@ -322,7 +321,7 @@ fn dispatch(
     request: Request,
     service: &layout::RcpService,
     notifier: &Notifier<Ipc>,
-    queue: &SyncSender<Job>,
+    queue: &FairQueue<Job>,
     shared: &Shared,
     limits: &Limits,
 ) {
@@ -343,41 +342,61 @@ fn dispatch(
             let mut response = ResponseHeader::answering(&header);
             response.info = shared.info;
             if shape.task == Task::Stats {
-                response.stats = stats(shared, service);
+                response.stats = stats(shared, service, queue);
             }
             response.timings.total_us = micros(received.elapsed());
             send_header_only(&request, response, notifier, shared);
             debug!(total_us = response.timings.total_us, "served");
         }
         Task::Flow | Task::Pose => {
-            shared.counters.queue_depth.fetch_add(1, Ordering::Relaxed);
+            let client = request.origin().value();
             let job = Job {
                 request,
                 shape,
                 received,
             };
-            match queue.try_send(job) {
-                Ok(()) => {}
-                Err(TrySendError::Full(job)) | Err(TrySendError::Disconnected(job)) => {
-                    shared.counters.queue_depth.fetch_sub(1, Ordering::Relaxed);
-                    let _span =
-                        info_span!("request", id = header.request_id, task = shape.task.name())
-                            .entered();
-                    let error = ProtoError::new(
-                        ErrorCode::Overloaded,
-                        format!(
-                            "all {} workers busy and the queue of {} is full; retry later",
-                            shared.info.workers, shared.info.queue_capacity
-                        ),
-                    );
-                    reply_error(&job.request, &header, &error, received, notifier, shared);
-                }
+            let refuse = |job: Job, detail: String| {
+                let header = *job.request.user_header();
+                let _span = info_span!(
+                    "request",
+                    id = header.request_id,
+                    task = job.shape.task.name()
+                )
+                .entered();
+                let error = ProtoError::new(ErrorCode::Overloaded, detail);
+                reply_error(
+                    &job.request,
+                    &header,
+                    &error,
+                    job.received,
+                    notifier,
+                    shared,
+                );
+            };
+            match queue.push(client, job) {
+                Admission::Queued => {}
+                Admission::QueuedEvicting(evicted) => refuse(
+                    evicted,
+                    format!(
+                        "queue of {} full and this client holds the most queued requests; \
+                         its newest gave way to another client's; retry later",
+                        queue.capacity()
+                    ),
+                ),
+                Admission::Refused(job) => refuse(
+                    job,
+                    format!(
+                        "all {} workers busy and the queue of {} is full; retry later",
+                        shared.info.workers,
+                        queue.capacity()
+                    ),
+                ),
             }
         }
     }
 }
 
-fn stats(shared: &Shared, service: &layout::RcpService) -> ServiceStats {
+fn stats(shared: &Shared, service: &layout::RcpService, queue: &FairQueue<Job>) -> ServiceStats {
     let c = &shared.counters;
     let mut errors_by_code = [0u64; rcp_proto::ERROR_SLOTS];
     for (slot, counter) in errors_by_code.iter_mut().zip(&c.errors) {
@@ -387,22 +406,15 @@ fn stats(shared: &Shared, service: &layout::RcpService) -> ServiceStats {
         uptime_ms: shared.started.elapsed().as_millis() as u64,
         served_ok: c.served_ok.load(Ordering::Relaxed),
         errors_by_code,
-        queue_depth: c.queue_depth.load(Ordering::Relaxed),
+        queue_depth: queue.len() as u32,
         busy_workers: c.busy_workers.load(Ordering::Relaxed),
         clients: service.dynamic_config().number_of_clients() as u32,
         _reserved: 0,
     }
 }
 
-fn worker(jobs: &Mutex<Receiver<Job>>, shared: &Shared, notifier: &Notifier<Ipc>) {
-    loop {
-        // The lock is held only while waiting for the next job, not while serving it.
-        let job = match jobs.lock() {
-            Ok(receiver) => receiver.recv(),
-            Err(_) => return,
-        };
-        let Ok(job) = job else { return };
-        shared.counters.queue_depth.fetch_sub(1, Ordering::Relaxed);
+fn worker(jobs: &FairQueue<Job>, shared: &Shared, notifier: &Notifier<Ipc>) {
+    while let Some(job) = jobs.pop() {
         shared.counters.busy_workers.fetch_add(1, Ordering::Relaxed);
         serve(job, shared, notifier);
         shared.counters.busy_workers.fetch_sub(1, Ordering::Relaxed);

@@ -3,8 +3,10 @@
 //!
 //! - [`estimator`]: the [`estimator::Estimator`] trait and the `--estimator` registry.
 //! - [`icp`]: the classical rigid ICP estimator.
-//! - [`daemon`]: receive loop, bounded work queue, workers, stats.
+//! - [`daemon`]: receive loop, workers, stats.
+//! - [`scheduler`]: the bounded work queue, round-robin and fair across clients.
 
 pub mod daemon;
 pub mod estimator;
 pub mod icp;
+pub mod scheduler;
