@@ -259,6 +259,21 @@ impl PoseTensors {
 /// Weighted Kabsch: the rigid motion minimising `sum_i w_i |R s_i + t - d_i|^2`, differentiable
 /// in `dst [n, 3]`, `weights [n, 1]` (and `src`). Weights must be >= 0 with a positive sum.
 pub fn weighted_kabsch(src: &Tensor, dst: &Tensor, weights: &Tensor) -> Result<PoseTensors> {
+    weighted_kabsch_with_prior(src, dst, weights, None)
+}
+
+/// [`weighted_kabsch`] with a prior toward the identity rotation: `prior [1]` (>= 0) times the
+/// clouds' weighted spread is added to Horn's matrix at the identity quaternion, i.e. to the
+/// objective `q^T N q`. When the correspondences carry no rotation (every source point matched
+/// to about the same target point, as an untrained feature matching does) the result is the
+/// identity rotation with the centroid shift instead of an arbitrary rotation; with
+/// informative correspondences the data term dominates.
+pub fn weighted_kabsch_with_prior(
+    src: &Tensor,
+    dst: &Tensor,
+    weights: &Tensor,
+    prior: Option<&Tensor>,
+) -> Result<PoseTensors> {
     let dt = src.dtype();
     let wsum = (weights.sum_all()? + 1e-12)?;
     let wn = weights.broadcast_div(&wsum)?; // [n, 1]
@@ -268,7 +283,18 @@ pub fn weighted_kabsch(src: &Tensor, dst: &Tensor, weights: &Tensor) -> Result<P
     let d = dst.broadcast_sub(&cd)?;
     let h = s.broadcast_mul(&wn)?.t()?.matmul(&d)?; // [3, 3], H_ab = sum w s_a d_b
     let map = Tensor::from_vec(horn_map(), (16, 9), &Device::Cpu)?.to_dtype(dt)?;
-    let n = map.matmul(&h.reshape((9, 1))?)?.reshape((4, 4))?;
+    let mut n = map.matmul(&h.reshape((9, 1))?)?.reshape((4, 4))?;
+    if let Some(prior) = prior {
+        // weighted spread: (sum w |s|^2 + sum w |d|^2) / 2, the largest value q^T N q reaches
+        let spread = ((s.sqr()?.broadcast_mul(&wn)?.sum_all()?
+            + d.sqr()?.broadcast_mul(&wn)?.sum_all()?)?
+            * 0.5)?;
+        let mut e00 = vec![0.0f32; 16];
+        e00[0] = 1.0;
+        let e00 = Tensor::from_vec(e00, (4, 4), &Device::Cpu)?.to_dtype(dt)?;
+        let scale = prior.flatten_all()?.reshape(())?.mul(&spread)?;
+        n = (n + e00.broadcast_mul(&scale)?)?;
+    }
     let q = n.contiguous()?.apply_op1(DominantEigenvector)?;
     let rotation = quaternion_to_matrix(&q)?;
     let translation = cd.sub(&cs.matmul(&rotation.t()?)?)?;
@@ -465,6 +491,58 @@ mod tests {
                 assert!(gv.iter().all(|x| x.is_finite()), "case {k}: {gv:?}");
             }
         }
+    }
+
+    #[test]
+    fn prior_pulls_uninformative_matches_to_identity() {
+        let n = 30;
+        let src = cloud(n, [1.0, 0.8, 0.5], 21);
+        // every point matched to (about) one target point: no rotation information
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(22);
+        let dst: Vec<f64> = (0..n)
+            .flat_map(|_| [0.3 + rng.random_range(-1e-3..1e-3), -0.2, 0.1])
+            .collect();
+        let w = vec![1.0; n];
+        let prior = Tensor::new(&[0.5f64], &Device::Cpu).unwrap();
+        let p = weighted_kabsch_with_prior(
+            &t64(&src, n, 3),
+            &t64(&dst, n, 3),
+            &t64(&w, n, 1),
+            Some(&prior),
+        )
+        .unwrap()
+        .to_rigid()
+        .unwrap();
+        assert!(p.rotation.angle() < 0.01, "{}", p.rotation.angle());
+        // informative matches: a small prior biases the rotation only slightly
+        let q = UnitQuaternion::from_euler_angles(0.4, -0.3, 0.5);
+        let dst = moved(&src, &q, Vector3::new(0.1, 0.0, 0.2));
+        let small = Tensor::new(&[0.05f64], &Device::Cpu).unwrap();
+        let p = weighted_kabsch_with_prior(
+            &t64(&src, n, 3),
+            &t64(&dst, n, 3),
+            &t64(&w, n, 1),
+            Some(&small),
+        )
+        .unwrap()
+        .to_rigid()
+        .unwrap();
+        assert!(p.rotation.angle_to(&q).to_degrees() < 5.0);
+        // and the prior's weight gets a gradient
+        let pv = candle_core::Var::from_tensor(&small).unwrap();
+        let l = weighted_kabsch_with_prior(
+            &t64(&src, n, 3),
+            &t64(&dst, n, 3),
+            &t64(&w, n, 1),
+            Some(pv.as_tensor()),
+        )
+        .unwrap()
+        .rotation
+        .sum_all()
+        .unwrap();
+        let g = l.backward().unwrap();
+        let gp: Vec<f64> = g.get(pv.as_tensor()).unwrap().to_vec1().unwrap();
+        assert!(gp[0].is_finite() && gp[0] != 0.0);
     }
 
     #[test]

@@ -1,7 +1,10 @@
 //! The registration variant of RCP (paper section 3), built from rcp-model's blocks.
 //!
 //! - Features of both clouds (shared PointNet++), initial flow by feature matching, initial
-//!   pose = weighted Kabsch of that flow at the 1/4 level (uniform weights).
+//!   pose = weighted Kabsch of that flow at the 1/4 level (uniform weights) with a learnt
+//!   prior toward the identity rotation (an untrained matching sends every point to about the
+//!   target's centroid, whose Kabsch rotation is arbitrary; the prior makes it identity +
+//!   centroid shift, ICP's start, until the matching carries information).
 //! - Per iteration, with the current pose X (detached, as the flow network detaches its warped
 //!   points): the pose's per-point flow; features re-extracted at the moved source; the
 //!   point-wise optimisation gives auxiliary flows and a cost; per-point confidences from the
@@ -13,7 +16,7 @@
 //! 2048-point cloud, 358 for the 1434 points a 70 % crop keeps). See README for the measured
 //! cost that led to it.
 
-use crate::kabsch::{PoseTensors, weighted_kabsch};
+use crate::kabsch::{PoseTensors, weighted_kabsch, weighted_kabsch_with_prior};
 use candle_core::{D, DType, Device, Result, Tensor, bail};
 use candle_nn::VarBuilder;
 use rcp_model::blocks::{Group, Linear, points_tensor, tensor_points};
@@ -69,6 +72,8 @@ pub struct RcpPoseNet {
     pointwise_optim_layer: PointWiseOptimLayer,
     gru: GruReg,
     confidence: Linear,
+    /// softplus of this is the weight of the identity prior of the initial pose's Kabsch
+    init_prior_logit: Tensor,
     head0: Linear,
     head1: Linear,
 }
@@ -160,6 +165,11 @@ impl RcpPoseNet {
             )?,
             gru: GruReg::new(vb.pp("gru"))?,
             confidence: Linear::new(vb.pp("confidence"), HIDDEN, 1, true)?,
+            init_prior_logit: vb.get_with_hints(
+                1,
+                "initial_pose.prior_logit",
+                candle_nn::Init::Const(0.0),
+            )?,
             head0: Linear::new(vb.pp("pose_head.0"), HIDDEN, HIDDEN, true)?,
             head1,
         })
@@ -195,7 +205,9 @@ impl RcpPoseNet {
         let l = &sp.levels;
         let n4 = l.p4.len();
         let uniform = Tensor::ones((n4, 1), dt, &Device::Cpu)?;
-        let initial = weighted_kabsch(&l.t4, &(&l.t4 + &flow_lr)?, &uniform)?;
+        let prior = (self.init_prior_logit.exp()? + 1.0)?.log()?; // softplus, 0.69 at start
+        let initial =
+            weighted_kabsch_with_prior(&l.t4, &(&l.t4 + &flow_lr)?, &uniform, Some(&prior))?;
         let mut poses = vec![initial];
         let mut auxiliary = Vec::new();
         if iterations == 0 {
