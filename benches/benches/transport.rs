@@ -4,12 +4,16 @@
 //!
 //! Every server here is an echo: it answers with the first N x 3 floats of the request (the
 //! source cloud), so all variants move the same bytes and do the same copy on the server.
-//! - `iox_spin`: rcp-client's zero-copy path (loan, write the points in place, send, read the
-//!   reply in place); client and server busy-poll (the spin-before-block policy while requests
-//!   keep coming).
+//! - `iox_spin`: rcp-client's zero-copy path as a caller whose points sit in its own `Vec` uses
+//!   it: loan, copy the points into the loan, send (the library zero-fills the loan and checks
+//!   the points are finite), read the reply in place; the echo copies the source into the
+//!   reply. Client and server busy-poll (the spin-before-block policy while requests keep
+//!   coming).
 //! - `iox_block`: the same, both sides block on the iceoryx2 wake-up events (spin 0).
-//! - `iox_raw_spin`: bare iceoryx2 ports with the rcp service layout, no client library: shows
-//!   what the library's checks (finite test, zero-fill of the loan) cost.
+//! - `iox_inplace_spin`, `iox_inplace_block`: transport alone. Bare iceoryx2 ports on the rcp
+//!   layout; the points are already where the producer wrote them (in the loaned chunk) and
+//!   the reply is sent where the estimator would have written it, so no payload byte is copied
+//!   or touched: only loans, the header, the send, the wake-up and the receive are timed.
 //! - `tcp`, `uds`: the frame is serialised once before timing (generous to the baselines);
 //!   each iteration writes it, the server reads it and writes N x 3 floats back, the client
 //!   reads them.
@@ -50,13 +54,18 @@ struct IoxEcho {
 }
 
 impl IoxEcho {
-    fn start(tag: &str, max_points: usize, spin: Duration) -> IoxEcho {
+    /// `in_place`: the reply is sent without writing its payload, as when the estimator has
+    /// already written its result into the loaned response; otherwise it copies the source
+    /// cloud into the reply (the same copy the TCP and UDS servers do).
+    fn start(tag: &str, max_points: usize, spin: Duration, in_place: bool) -> IoxEcho {
         let service = format!("rcp-bench-{}-{tag}", std::process::id());
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let thread = {
             let (service, stop) = (service.clone(), Arc::clone(&stop));
-            std::thread::spawn(move || echo_loop(&service, max_points, spin, &stop, ready_tx))
+            std::thread::spawn(move || {
+                echo_loop(&service, max_points, spin, in_place, &stop, ready_tx)
+            })
         };
         ready_rx.recv().expect("echo server started");
         IoxEcho {
@@ -80,6 +89,7 @@ fn echo_loop(
     service: &str,
     max_points: usize,
     spin: Duration,
+    in_place: bool,
     stop: &AtomicBool,
     ready: std::sync::mpsc::Sender<()>,
 ) {
@@ -122,7 +132,14 @@ fn echo_loop(
                 let started = Instant::now();
                 let payload = request.payload();
                 let loan = request.loan_slice_uninit(floats).expect("loan reply");
-                let mut reply = loan.write_from_slice(&payload[..floats]);
+                let mut reply = if in_place {
+                    // SAFETY: the chunk is mapped shared memory: fresh tmpfs pages are zeroed
+                    // and reused chunks hold earlier replies, so every byte is initialised,
+                    // and any bit pattern is a valid f32.
+                    unsafe { loan.assume_init() }
+                } else {
+                    loan.write_from_slice(&payload[..floats])
+                };
                 response.flow_rows = header.source_points;
                 response.timings.total_us = started.elapsed().as_micros() as u32;
                 *reply.user_header_mut() = response;
@@ -144,15 +161,21 @@ fn echo_loop(
     }
 }
 
-/// Bare iceoryx2 client port on the rcp layout: loan, write the points, send, spin for the
-/// reply. No checks, no wake-up events.
+/// Bare iceoryx2 client port on the rcp layout, no client library. In place: the points are
+/// where a producer wrote them, in the loaned chunk; after the first few round trips (which
+/// write them into every chunk of the pool) it writes only the header, so what is timed is the
+/// transport itself. Waits by spinning, or (spin 0) on the reply wake-up event.
 struct RawClient {
     _node: Node<Ipc>,
     port: iceoryx2::port::client::Client<Ipc, [f32], RequestHeader, [f32], ResponseHeader>,
+    wakeups: layout::ClientWakeups,
+    token: u32,
+    spin: Duration,
+    filled: usize,
 }
 
 impl RawClient {
-    fn connect(service: &str, max_points: usize) -> RawClient {
+    fn connect(service: &str, max_points: usize, spin: Duration) -> RawClient {
         let node = NodeBuilder::new()
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Ipc>()
@@ -164,33 +187,58 @@ impl RawClient {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .expect("client port");
-        RawClient { _node: node, port }
+        let token = 0x5eed_0000 | (std::process::id() & 0xffff);
+        let wakeups = layout::open_client_wakeups(&node, service, token).expect("wake-ups");
+        RawClient {
+            _node: node,
+            port,
+            wakeups,
+            token,
+            spin,
+            filled: 0,
+        }
     }
 
-    fn round_trip(&self, source: &[[f32; 3]], target: &[[f32; 3]]) -> f32 {
+    fn round_trip(&mut self, source: &[[f32; 3]], target: &[[f32; 3]]) -> f32 {
+        /// More than the chunks a client port holds (2 * in-flight + loaned).
+        const FILL_ROUNDS: usize = 8;
         let floats = 3 * (source.len() + target.len());
         let mut loan = self.port.loan_slice_uninit(floats).expect("loan");
-        let (s, t) = loan.payload_mut().split_at_mut(3 * source.len());
-        for (slot, v) in s.iter_mut().zip(source.as_flattened()) {
-            slot.write(*v);
+        if self.filled < FILL_ROUNDS {
+            self.filled += 1;
+            let (s, t) = loan.payload_mut().split_at_mut(3 * source.len());
+            for (slot, v) in s.iter_mut().zip(source.as_flattened()) {
+                slot.write(*v);
+            }
+            for (slot, v) in t.iter_mut().zip(target.as_flattened()) {
+                slot.write(*v);
+            }
         }
-        for (slot, v) in t.iter_mut().zip(target.as_flattened()) {
-            slot.write(*v);
-        }
-        // SAFETY: every element of the payload was written just above.
+        // SAFETY: mapped shared memory, every byte initialised (zeroed pages or points written
+        // by an earlier round trip); any bit pattern is a valid f32.
         let mut request = unsafe { loan.assume_init() };
         *request.user_header_mut() = RequestHeader {
             source_points: source.len() as u32,
             target_points: target.len() as u32,
             iterations: 7,
+            reply_token: if self.spin.is_zero() { self.token } else { 0 },
             ..RequestHeader::new(Task::Flow, 1)
         };
         let pending = request.send().expect("send");
+        let _ = self.wakeups.daemon.notify();
+        let sent = Instant::now();
         loop {
             if let Some(reply) = pending.receive().expect("receive") {
                 return *reply.payload().last().expect("non-empty reply");
             }
-            std::hint::spin_loop();
+            if sent.elapsed() < self.spin {
+                std::hint::spin_loop();
+            } else {
+                let _ = self
+                    .wakeups
+                    .replies
+                    .timed_wait(|_| {}, Duration::from_millis(50));
+            }
         }
     }
 }
@@ -246,6 +294,29 @@ fn stream_round_trip(stream: &mut (impl Read + Write), frame: &[u8], reply: &mut
     *reply.last().expect("non-empty reply")
 }
 
+/// Times `count` single round trips one by one and prints their percentiles: criterion's
+/// estimate is a mean over batches, which one descheduled spinner on a busy 2-core machine
+/// inflates; the median is the figure the targets are stated in.
+fn percentiles(label: &str, n: usize, mut round_trip: impl FnMut()) {
+    let count = if n > 10_000 { 300 } else { 3000 };
+    let mut us: Vec<f64> = (0..count)
+        .map(|_| {
+            let t = Instant::now();
+            round_trip();
+            t.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    us.sort_by(f64::total_cmp);
+    let q = |p: f64| us[((us.len() - 1) as f64 * p).round() as usize];
+    eprintln!(
+        "percentiles {label}/{n}: p50 {:.1} us  p90 {:.1} us  p99 {:.1} us  max {:.1} us  ({count} round trips)",
+        q(0.5),
+        q(0.9),
+        q(0.99),
+        q(1.0)
+    );
+}
+
 fn transport(c: &mut Criterion) {
     set_log_level_from_env_or(LogLevel::Error);
     let mut group = c.benchmark_group("transport");
@@ -262,7 +333,7 @@ fn transport(c: &mut Criterion) {
             ("iox_spin", Duration::from_secs(3600)),
             ("iox_block", Duration::ZERO),
         ] {
-            let echo = IoxEcho::start(name, n, spin);
+            let echo = IoxEcho::start(name, n, spin, false);
             let mut client = Client::connect_with(
                 &echo.service,
                 ClientOptions {
@@ -274,15 +345,24 @@ fn transport(c: &mut Criterion) {
             group.bench_with_input(BenchmarkId::new(name, n), &n, |b, _| {
                 b.iter(|| library_round_trip(&mut client, &source, &target))
             });
+            percentiles(name, n, || {
+                std::hint::black_box(library_round_trip(&mut client, &source, &target));
+            });
             drop(client);
             drop(echo);
         }
 
-        {
-            let echo = IoxEcho::start("raw", n, Duration::from_secs(3600));
-            let raw = RawClient::connect(&echo.service, n);
-            group.bench_with_input(BenchmarkId::new("iox_raw_spin", n), &n, |b, _| {
+        for (name, spin) in [
+            ("iox_inplace_spin", Duration::from_secs(3600)),
+            ("iox_inplace_block", Duration::ZERO),
+        ] {
+            let echo = IoxEcho::start(name, n, spin, true);
+            let mut raw = RawClient::connect(&echo.service, n, spin);
+            group.bench_with_input(BenchmarkId::new(name, n), &n, |b, _| {
                 b.iter(|| raw.round_trip(&source, &target))
+            });
+            percentiles(name, n, || {
+                std::hint::black_box(raw.round_trip(&source, &target));
             });
             drop(raw);
             drop(echo);
@@ -303,6 +383,9 @@ fn transport(c: &mut Criterion) {
             group.bench_with_input(BenchmarkId::new("tcp", n), &n, |b, _| {
                 b.iter(|| stream_round_trip(&mut stream, &frame, &mut reply))
             });
+            percentiles("tcp", n, || {
+                std::hint::black_box(stream_round_trip(&mut stream, &frame, &mut reply));
+            });
             drop(stream);
             let _ = server.join();
         }
@@ -317,6 +400,9 @@ fn transport(c: &mut Criterion) {
             let mut stream = UnixStream::connect(&path).expect("connect uds");
             group.bench_with_input(BenchmarkId::new("uds", n), &n, |b, _| {
                 b.iter(|| stream_round_trip(&mut stream, &frame, &mut reply))
+            });
+            percentiles("uds", n, || {
+                std::hint::black_box(stream_round_trip(&mut stream, &frame, &mut reply));
             });
             drop(stream);
             let _ = server.join();
