@@ -136,7 +136,6 @@ fn polite(service: &str, duration: Duration) -> Outcomes {
 }
 
 #[test]
-#[ignore = "rcpd has no per-client fairness yet (issue 6): the polite client gets ~0 % served"]
 fn a_flooding_client_does_not_starve_a_polite_one() {
     let service = unique_service("fair");
     // One worker, a queue shorter than the flooder's in-flight allowance: without fairness the
