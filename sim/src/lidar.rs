@@ -137,8 +137,16 @@ fn pedestrian(rng: &mut impl Rng) -> Mesh {
 pub fn generate(rng: &mut impl Rng, cfg: &LidarConfig) -> FlowDetail {
     let h = rng.random_range(cfg.sensor_height.0..cfg.sensor_height.1);
     let ground_y = -h;
-    let road_half = rng.random_range(3.5..7.0f32);
-    let road_c = -rng.random_range(1.0..(road_half - 1.0).max(1.1));
+    // Lanes: the sensor drives in the middle of its lane (x = 0), the oncoming lane lies one
+    // lane width to the left, and each side may have a parking lane along its curb. Parked and
+    // moving cars thus never overlap the sensor.
+    let lane = rng.random_range(3.0..3.6f32);
+    let parking = [rng.random_bool(0.5), rng.random_bool(0.75)]; // [left, right]
+    let margin = |park: bool| if park { 2.3 } else { 0.4 };
+    let right_curb = lane / 2.0 + margin(parking[1]);
+    let left_curb = -1.5 * lane - margin(parking[0]);
+    let road_c = (left_curb + right_curb) / 2.0;
+    let road_half = (right_curb - left_curb) / 2.0;
     let sidewalk = rng.random_range(2.0..4.5f32);
     // Nothing beyond ~45 m can give a point under the 35 m limit in either sweep (ego moves at
     // most 1.5 m), nor hide one, so the street is built only that far.
@@ -288,16 +296,17 @@ pub fn generate(rng: &mut impl Rng, cfg: &LidarConfig) -> FlowDetail {
                 z += 5.0;
             }
         }
-        // Parked cars along the curb.
+        // Parked cars along the curb, where that side has a parking lane.
+        let side_parks = parking[usize::from(s > 0.0)];
         let mut z = z_min + rng.random_range(0.0..6.0);
-        while z < z_max {
-            if rng.random_bool(0.7) {
+        while side_parks && z < z_max {
+            if rng.random_bool(0.75) {
                 let heading = if rng.random_bool(0.8) {
                     0.0
                 } else {
                     std::f32::consts::PI
                 } + rng.random_range(-0.05..0.05);
-                let x = curb_x - s * rng.random_range(0.9..1.3);
+                let x = curb_x - s * rng.random_range(1.0..1.25);
                 fixed.push(place(shapes::car(rng), x, ground_y, z, heading));
             }
             z += rng.random_range(4.8..7.5);
@@ -314,7 +323,7 @@ pub fn generate(rng: &mut impl Rng, cfg: &LidarConfig) -> FlowDetail {
     )];
 
     // Moving cars in the ego lane (same direction) and the oncoming lane.
-    let oncoming_x = road_c - road_half / 2.0;
+    let oncoming_x = -lane;
     let mut taken: Vec<(bool, f32)> = Vec::new();
     for _ in 0..rng.random_range(cfg.moving_cars.0..=cfg.moving_cars.1) {
         let oncoming = rng.random_bool(0.4);
@@ -331,9 +340,9 @@ pub fn generate(rng: &mut impl Rng, cfg: &LidarConfig) -> FlowDetail {
         }
         taken.push((oncoming, z));
         let x = if oncoming {
-            oncoming_x + rng.random_range(-0.4..0.4)
+            oncoming_x + rng.random_range(-0.3..0.3)
         } else {
-            rng.random_range(-0.4..0.4)
+            rng.random_range(-0.3..0.3)
         };
         let heading =
             if oncoming { std::f32::consts::PI } else { 0.0 } + rng.random_range(-0.04..0.04);

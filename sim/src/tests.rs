@@ -375,3 +375,56 @@ fn mesh_library_loads_a_directory() {
     let s = generate_flow_detail(SceneKind::Things, 1, &cfg);
     assert!(!s.sample.pc1.is_empty());
 }
+
+#[test]
+fn pose_rotations_stay_within_45_degrees_per_axis() {
+    let cfg = SimConfig::default();
+    for seed in 0..200 {
+        let d = generate_pose_detail(ShapeSplit::Train, seed, &cfg);
+        // R = Rx(ax) Ry(ay) Rz(az), so R^T = Rz(-az) Ry(-ay) Rx(-ax), whose (roll, pitch, yaw)
+        // in nalgebra's convention are (-ax, -ay, -az).
+        let (rx, ry, rz) = d.transform.rotation.inverse().euler_angles();
+        for a in [rx, ry, rz] {
+            assert!(
+                a.abs().to_degrees() <= 45.0 + 1e-6,
+                "seed {seed}: {}",
+                a.to_degrees()
+            );
+        }
+    }
+}
+
+#[test]
+fn written_samples_read_back_identical() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = generate_flow_sample(SceneKind::Lidar, 21);
+    rcp_io::write_flow_sample(&dir.path().join("000000"), &s).unwrap();
+    assert_eq!(
+        rcp_io::read_flow_sample(&dir.path().join("000000")).unwrap(),
+        s
+    );
+    let p = generate_pose_pair(ShapeSplit::Validation, 21);
+    rcp_io::write_pose_pair(&dir.path().join("000001"), &p).unwrap();
+    assert_eq!(
+        rcp_io::read_pose_pair(&dir.path().join("000001")).unwrap(),
+        p
+    );
+}
+
+#[test]
+fn no_degenerate_scenes_over_many_seeds() {
+    // Seed 1048 once put a parked car around the LiDAR and produced an empty sample.
+    let cfg = SimConfig::default();
+    for seed in 1000..1060 {
+        let n = generate_flow_detail(SceneKind::Lidar, seed, &cfg)
+            .sample
+            .pc1
+            .len();
+        assert!(n > 3_000, "lidar seed {seed}: {n} points");
+        let n = generate_flow_detail(SceneKind::Things, seed, &cfg)
+            .sample
+            .pc1
+            .len();
+        assert!(n > 3_000, "things seed {seed}: {n} points");
+    }
+}

@@ -37,7 +37,7 @@ impl Default for ThingsConfig {
             width: 240,
             height: 135,
             hfov_deg: 54.0,
-            objects: (5, 12),
+            objects: (6, 14),
             background_objects: (2, 5),
             object_translation_sigma: 0.15,
             object_max_rotation_deg: 10.0,
@@ -90,7 +90,7 @@ fn object_motion(
 /// Backdrop: a bumpy wall far away (partly beyond 35 m) and sometimes a floor.
 fn backdrop(rng: &mut impl Rng) -> Vec<Mesh> {
     let mut parts = Vec::new();
-    let z0 = rng.random_range(22.0..42.0f32);
+    let z0 = rng.random_range(16.0..36.0f32);
     let waves: Vec<(f32, f32, f32, f32)> = (0..4)
         .map(|_| {
             (

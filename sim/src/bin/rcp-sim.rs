@@ -345,6 +345,7 @@ fn camera_view(out: &Path, cfg: &SimConfig, pc1: &[[f32; 3]]) -> Result<()> {
 fn bench(what: What, count: u64, seed: u64, cfg: &SimConfig) {
     let mut ms = Vec::new();
     let mut points = 0usize;
+    let mut fewest = usize::MAX;
     let mut flow_sum = 0f64;
     let mut flow_n = 0usize;
     let mut under_1m = 0usize;
@@ -360,6 +361,7 @@ fn bench(what: What, count: u64, seed: u64, cfg: &SimConfig) {
                 let d = generate_flow_detail(kind, seed + i, cfg);
                 ms.push(t.elapsed().as_secs_f64() * 1e3);
                 points += d.sample.pc1.len();
+                fewest = fewest.min(d.sample.pc1.len());
                 for f in d.sample.flow() {
                     let m = f64::from((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
                     flow_sum += m;
@@ -376,6 +378,7 @@ fn bench(what: What, count: u64, seed: u64, cfg: &SimConfig) {
                 let d = generate_pose_detail(split, seed + i, cfg);
                 ms.push(t.elapsed().as_secs_f64() * 1e3);
                 points += d.pair.src.len();
+                fewest = fewest.min(d.pair.src.len());
             }
         }
     }
@@ -384,7 +387,7 @@ fn bench(what: What, count: u64, seed: u64, cfg: &SimConfig) {
     let q = |p: f64| sorted[((sorted.len() - 1) as f64 * p).round() as usize];
     let mean = ms.iter().sum::<f64>() / ms.len().max(1) as f64;
     println!(
-        "samples {count}  mean {mean:.1} ms  median {:.1} ms  p95 {:.1} ms  max {:.1} ms  mean points {:.0}",
+        "samples {count}  mean {mean:.1} ms  median {:.1} ms  p95 {:.1} ms  max {:.1} ms  mean points {:.0}  fewest {fewest}",
         q(0.5),
         q(0.95),
         sorted.last().copied().unwrap_or(0.0),
