@@ -182,6 +182,14 @@ impl Reply {
     }
 }
 
+/// Copies `src` into uninitialised shared memory (compiles to a memcpy).
+fn write_floats(dst: &mut [std::mem::MaybeUninit<f32>], src: &[f32]) {
+    debug_assert_eq!(dst.len(), src.len());
+    for (d, s) in dst.iter_mut().zip(src) {
+        d.write(*s);
+    }
+}
+
 fn header_transform(h: &ResponseHeader) -> RigidTransform {
     let [w, x, y, z] = h.rotation_wxyz;
     let [tx, ty, tz] = h.translation;
@@ -446,16 +454,18 @@ impl Client {
         let limits = self.limits();
         rcp_proto::check_request(&header, floats, &limits).map_err(ClientError::Invalid)?;
         rcp_proto::check_clouds(source, target).map_err(ClientError::Invalid)?;
-        let source_floats = source.as_flattened();
-        let target_floats = target.as_flattened();
-        let n = source_floats.len();
-        let request = self.loan_raw(header, floats, |i| {
-            if i < n {
-                source_floats[i]
-            } else {
-                target_floats[i - n]
-            }
-        })?;
+        let conn = self.conn.as_ref().expect("connected");
+        let mut loan = conn
+            .port
+            .loan_slice_uninit(floats)
+            .map_err(|e| ClientError::Transport(format!("cannot loan {floats} floats: {e:?}")))?;
+        // The one copy of this form: both clouds into shared memory (two memcpys).
+        let (into_source, into_target) = loan.payload_mut().split_at_mut(3 * source.len());
+        write_floats(into_source, source.as_flattened());
+        write_floats(into_target, target.as_flattened());
+        // SAFETY: every element of the payload was written just above.
+        let mut request = unsafe { loan.assume_init() };
+        *request.user_header_mut() = header;
         let response = self.exchange(request)?;
         response
             .user_header()
