@@ -403,6 +403,31 @@ impl Trainer {
         Ok(by_kind.into_iter().map(|(k, a)| (k, a.mean())).collect())
     }
 
+    /// Zero-flow and rigid-ICP metrics on the validation set, per kind, so that the validation
+    /// curve can be read against the baselines.
+    pub fn validation_baselines(&self) -> Vec<(SimKind, FlowMetrics, FlowMetrics)> {
+        let mut out: Vec<(SimKind, MetricsMean, MetricsMean)> = Vec::new();
+        for (kind, pair) in &self.val {
+            let zero = flow_metrics(&vec![[0.0; 3]; pair.src.len()], &pair.gt);
+            let icp = flow_metrics(
+                &crate::eval::icp_flow(pair, &rcp_geom::IcpParams::default()),
+                &pair.gt,
+            );
+            let i = match out.iter().position(|(k, _, _)| k == kind) {
+                Some(i) => i,
+                None => {
+                    out.push((*kind, MetricsMean::default(), MetricsMean::default()));
+                    out.len() - 1
+                }
+            };
+            out[i].1.add(&zero);
+            out[i].2.add(&icp);
+        }
+        out.into_iter()
+            .map(|(k, z, i)| (k, z.mean(), i.mean()))
+            .collect()
+    }
+
     /// Re-estimates the batch norms' running statistics at the evaluation setting: `count`
     /// training-distribution pairs (no augmentation) of `points` points at `iterations` run in
     /// Mode::Train without a backward pass; after each pair the running estimates (an EMA over

@@ -212,6 +212,16 @@ fn main() -> anyhow::Result<()> {
         rcp_model::parameter_count(trainer.varmap())
     );
 
+    for (kind, zero, icp) in trainer.validation_baselines() {
+        log.line(&format!(
+            "val-baseline kind={} zero_epe3d={:.4} icp_epe3d={:.4} icp_acc3dr={:.4}",
+            kind.name(),
+            zero.epe3d,
+            icp.epe3d,
+            icp.acc3dr
+        ));
+    }
+
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&stop))?;
