@@ -30,6 +30,10 @@ pub use scene::FlowDetail;
 pub use shapes::{Family, TRAIN_FAMILIES, VALIDATION_FAMILIES};
 pub use things::ThingsConfig;
 
+/// Bumped whenever a change alters what a seed produces, so a data set on disk (its
+/// `rcp-sim.json`) and a table made from it can name the generator that made them.
+pub const GENERATOR_VERSION: u32 = 1;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum SceneKind {
     Things,

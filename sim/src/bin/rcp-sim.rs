@@ -145,6 +145,7 @@ fn main() -> Result<()> {
                 serde_json::json!({
                     "generator": "rcp-sim flow",
                     "version": env!("CARGO_PKG_VERSION"),
+                    "generator_version": rcp_sim::GENERATOR_VERSION,
                     "kind": format!("{scene:?}"),
                     "count": count,
                     "first_seed": seed,
@@ -182,6 +183,7 @@ fn main() -> Result<()> {
                 serde_json::json!({
                     "generator": "rcp-sim pose",
                     "version": env!("CARGO_PKG_VERSION"),
+                    "generator_version": rcp_sim::GENERATOR_VERSION,
                     "split": format!("{split:?}"),
                     "count": count,
                     "first_seed": seed,
