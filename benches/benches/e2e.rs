@@ -8,6 +8,12 @@
 //! benchmark says so and measures `icp`; `RCP_E2E_ESTIMATOR=icp|rcp` forces one, and
 //! `RCP_E2E_WEIGHTS=PATH` passes `--weights`. Build the daemon first:
 //! `cargo build --release -p rcp-service && cargo bench -p rcp-benches --bench e2e`
+//!
+//! The `workers` group sizes the daemon's worker pool for the RCP network: W workers run
+//! forwards in parallel, each inside its own rayon pool of T threads (candle's and the model's
+//! parallel ops run on the pool they are called from), for (W, T) in (1,1), (1,2), (2,1),
+//! (2,2). Criterion's time is wall time per request at that concurrency (1 / throughput).
+//! The weights are seeded, not trained: inference costs the same.
 
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
@@ -15,9 +21,13 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use criterion::{BenchmarkId, Criterion, SamplingMode, criterion_group, criterion_main};
 use rcp_client::{Client, ClientOptions};
+use rcp_model::{RcpConfig, RcpFlowEstimator};
 use rcp_proto::Task;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 const POINTS: usize = 8192;
 const ITERATIONS: [u16; 2] = [7, 14];
@@ -193,5 +203,56 @@ fn e2e(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, e2e);
+/// Requests per second of the RCP network with `workers` parallel workers of `threads` rayon
+/// threads each, as criterion time per request.
+fn workers(c: &mut Criterion) {
+    let estimator = std::sync::Arc::new(
+        RcpFlowEstimator::with_seed(7, &RcpConfig::default()).expect("seeded network"),
+    );
+    let source = cloud(POINTS, 0.0);
+    let target = cloud(POINTS, 0.2);
+    let mut group = c.benchmark_group("workers_rcp_8192_iters7");
+    // A forward takes long: the same few iterations per sample, not criterion's linear ramp.
+    group.sampling_mode(SamplingMode::Flat);
+    group.sample_size(10);
+    group.warm_up_time(Duration::from_secs(1));
+    group.measurement_time(Duration::from_secs(20));
+    for (workers, threads) in [(1usize, 1usize), (1, 2), (2, 1), (2, 2)] {
+        let pools: Vec<rayon::ThreadPool> = (0..workers)
+            .map(|_| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .expect("rayon pool")
+            })
+            .collect();
+        group.bench_function(format!("w{workers}_t{threads}"), |b| {
+            b.iter_custom(|iters| {
+                // Every worker runs ceil(iters / workers) forwards; time per request = wall
+                // time / requests served.
+                let each = iters.div_ceil(workers as u64);
+                let started = Instant::now();
+                std::thread::scope(|scope| {
+                    for pool in &pools {
+                        let (estimator, source, target) = (&estimator, &source, &target);
+                        scope.spawn(move || {
+                            pool.install(|| {
+                                for _ in 0..each {
+                                    let flow = estimator.flow(source, target, 7).expect("flow");
+                                    std::hint::black_box(flow.last());
+                                }
+                            })
+                        });
+                    }
+                });
+                started
+                    .elapsed()
+                    .mul_f64(iters as f64 / (each * workers as u64) as f64)
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, e2e, workers);
 criterion_main!(benches);
