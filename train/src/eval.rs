@@ -304,3 +304,75 @@ pub fn default_weights() -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/rcp-flow.safetensors")
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rigid_pair() -> Pair {
+        let mut state = 99u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f32) / (1u64 << 24) as f32
+        };
+        let src: Vec<[f32; 3]> = (0..500)
+            .map(|_| [next() * 4.0, next() * 2.0, 3.0 + next() * 4.0])
+            .collect();
+        let t = [0.05f32, 0.0, -0.03];
+        let tgt: Vec<[f32; 3]> = src
+            .iter()
+            .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
+            .collect();
+        Pair {
+            gt: vec![t; src.len()],
+            src,
+            tgt,
+        }
+    }
+
+    #[test]
+    fn baselines_on_a_rigid_translation() {
+        let pair = rigid_pair();
+        let zero = flow_metrics(&vec![[0.0; 3]; pair.src.len()], &pair.gt);
+        assert!((zero.epe3d - (0.05f64.powi(2) + 0.03f64.powi(2)).sqrt()).abs() < 1e-6);
+        let icp = flow_metrics(&icp_flow(&pair, &IcpParams::default()), &pair.gt);
+        assert!(icp.epe3d < 1e-3, "ICP EPE3D {}", icp.epe3d);
+        assert_eq!(icp.acc3ds, 1.0);
+        // Nearest neighbour moves each point onto its own moved copy when the motion is small
+        // against the spacing, and never does worse than the motion itself here.
+        let nn = flow_metrics(&nearest_flow(&pair), &pair.gt);
+        assert!(nn.epe3d < zero.epe3d, "{} vs {}", nn.epe3d, zero.epe3d);
+    }
+
+    #[test]
+    fn table_lists_every_method() {
+        let pair = rigid_pair();
+        let m = flow_metrics(&pair.gt, &pair.gt);
+        let r = PairResult {
+            name: "a".into(),
+            model: m,
+            zero: m,
+            nearest: m,
+            icp: m,
+            model_seconds: 1.0,
+            icp_seconds: 0.5,
+        };
+        let opts = EvalOptions {
+            iterations: 7,
+            batch_stats: false,
+            points: 8192,
+            icp: IcpParams::default(),
+            pictures: None,
+            ply: None,
+        };
+        let s = summarize(&[r.clone(), r], &opts);
+        assert_eq!(s.count, 2);
+        assert_eq!(s.mean_model_seconds, 1.0);
+        let t = table("x", &s);
+        for name in ["RCP", "rigid ICP", "nearest neighbour", "zero flow"] {
+            assert!(t.contains(name), "{t}");
+        }
+    }
+}
