@@ -85,6 +85,8 @@ pub struct EvalReport {
     pub icp: Summary,
     pub mean_model_ms: f64,
     pub mean_icp_ms: f64,
+    /// the model's errors after each iteration (index 0 = initial pose), same forward
+    pub per_iteration: Vec<Summary>,
     pub pairs: Vec<PairResult>,
 }
 
@@ -110,13 +112,18 @@ pub fn evaluate(
         })?;
     }
     let mut results = Vec::with_capacity(pairs.len());
+    let mut per_iteration: Vec<Vec<PairErrors>> = vec![Vec::new(); iterations + 1];
     for (i, (name, pair)) in pairs.iter().enumerate() {
         let truth = transform_of(pair)?;
         let t = Instant::now();
-        let pred = est
-            .pose(&pair.src, &pair.tgt, iterations)
+        let all = est
+            .poses(&pair.src, &pair.tgt, iterations)
             .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
         let model_ms = t.elapsed().as_secs_f64() * 1e3;
+        let pred = *all.last().expect("at least the initial pose");
+        for (k, p) in all.iter().enumerate() {
+            per_iteration[k].push(pair_errors(p, &truth));
+        }
         let t = Instant::now();
         let icp_pose = icp(&pair.src, &pair.tgt, &IcpParams::default())
             .map(|r| r.transform)
@@ -144,6 +151,7 @@ pub fn evaluate(
         icp: summarise(&results.iter().map(|r| r.icp).collect::<Vec<_>>()),
         mean_model_ms: results.iter().map(|r| r.model_ms).sum::<f64>() / n,
         mean_icp_ms: results.iter().map(|r| r.icp_ms).sum::<f64>() / n,
+        per_iteration: per_iteration.iter().map(|e| summarise(e)).collect(),
         pairs: results,
     })
 }
@@ -170,6 +178,14 @@ pub fn format_table(r: &EvalReport) -> String {
     out += "|---|---|---|---|---|---|---|---|\n";
     out += &row("RCP pose", &r.model, r.mean_model_ms);
     out += &row("ICP (identity start)", &r.icp, r.mean_icp_ms);
+    out += "\nRCP pose after each iteration (0 = initial pose):\n\n";
+    out += "| iteration | Error(R) deg | Error(t) | median Error(R) | median Error(t) |\n|---|---|---|---|---|\n";
+    for (k, s) in r.per_iteration.iter().enumerate() {
+        out += &format!(
+            "| {k} | {:.3} | {:.4} | {:.3} | {:.4} |\n",
+            s.error_r_deg, s.error_t, s.median_error_r_deg, s.median_error_t
+        );
+    }
     out
 }
 
@@ -201,6 +217,9 @@ mod tests {
         assert!(pics.join("sim-00007.png").exists());
         let table = format_table(&r);
         assert!(table.contains("ICP (identity start)"));
+        assert_eq!(r.per_iteration.len(), 2);
+        // the last iteration's summary is the model's
+        assert_eq!(r.per_iteration[1], r.model);
         // an empty folder is a clear error
         let empty = tempfile::tempdir().unwrap();
         assert!(load_pairs(&PairSource::Folders(empty.path().to_path_buf())).is_err());
