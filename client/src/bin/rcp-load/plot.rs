@@ -64,7 +64,7 @@ fn draw_inner(
     let max_count = counts.iter().copied().max().unwrap_or(1).max(1);
     let mut chart = ChartBuilder::on(&top)
         .caption(
-            format!("{title}: latency distribution ({} ok)", ok.len()),
+            format!("{title}: latency distribution ({} ok plotted)", ok.len()),
             ("sans-serif", 22),
         )
         .margin(12)
