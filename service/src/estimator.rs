@@ -93,7 +93,7 @@ pub fn warm_up_pair(n: usize) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
 /// `--estimator` choices.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum EstimatorKind {
-    /// The RCP network (needs trained weights).
+    /// The RCP networks: scene flow, and the registration variant for poses.
     Rcp,
     /// Rigid point-to-point ICP; flow = the rigid motion applied to every source point.
     Icp,
@@ -102,18 +102,18 @@ pub enum EstimatorKind {
 /// Everything an estimator may need from the command line.
 #[derive(Debug, Clone)]
 pub struct EstimatorOptions {
+    /// Scene-flow weights for `rcp` (default: the shipped ones compiled into the binary).
     pub weights: Option<PathBuf>,
+    /// Registration weights for `rcp` pose requests (default: the shipped ones).
+    pub pose_weights: Option<PathBuf>,
     pub icp: crate::icp::IcpSettings,
 }
 
 /// Why no estimator could be built.
 #[derive(Debug, thiserror::Error)]
 pub enum BuildError {
-    #[error(
-        "the rcp estimator is not available in this build (no trained weights{}); start rcpd with --estimator icp",
-        .weights.as_ref().map(|p| format!(", --weights {}", p.display())).unwrap_or_default()
-    )]
-    RcpUnavailable { weights: Option<PathBuf> },
+    #[error("could not load the rcp estimator: {0}")]
+    Rcp(#[from] crate::rcp::RcpLoadError),
     #[error("estimator warm-up failed: {0}")]
     WarmUp(EstimatorError),
 }
@@ -125,9 +125,10 @@ pub fn build(
 ) -> Result<Arc<dyn Estimator>, BuildError> {
     match kind {
         EstimatorKind::Icp => Ok(Arc::new(crate::icp::IcpEstimator::new(options.icp))),
-        EstimatorKind::Rcp => Err(BuildError::RcpUnavailable {
-            weights: options.weights.clone(),
-        }),
+        EstimatorKind::Rcp => Ok(Arc::new(crate::rcp::RcpEstimator::load(
+            options.weights.as_ref(),
+            options.pose_weights.as_ref(),
+        )?)),
     }
 }
 

@@ -3,10 +3,12 @@
 //!
 //! - [`estimator`]: the [`estimator::Estimator`] trait and the `--estimator` registry.
 //! - [`icp`]: the classical rigid ICP estimator.
+//! - [`rcp`]: the RCP networks (scene flow and registration) with the shipped weights.
 //! - [`daemon`]: receive loop, workers, stats.
 //! - [`scheduler`]: the bounded work queue, round-robin and fair across clients.
 
 pub mod daemon;
 pub mod estimator;
 pub mod icp;
+pub mod rcp;
 pub mod scheduler;

@@ -31,9 +31,14 @@ struct Args {
     /// Estimator to serve.
     #[arg(long, value_enum, default_value_t = EstimatorKind::Icp)]
     estimator: EstimatorKind,
-    /// Trained RCP weights (safetensors) for `--estimator rcp`.
+    /// Scene-flow weights (safetensors) for `--estimator rcp`; default: the shipped weights
+    /// compiled into this binary (`weights/rcp-flow.safetensors`).
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// Registration weights (safetensors) that answer `pose` requests with `--estimator rcp`;
+    /// default: the shipped `weights/rcp-pose.safetensors`.
+    #[arg(long)]
+    pose_weights: Option<PathBuf>,
     /// Largest cloud (points, each of source and target) a request may carry. Sets the size of
     /// the preallocated reply memory: max_clients * 2 * max_in_flight * 3 * N * 12 bytes.
     #[arg(long, default_value_t = rcp_proto::DEFAULT_MAX_POINTS)]
@@ -91,6 +96,7 @@ fn main() -> ExitCode {
         estimator: args.estimator,
         estimator_options: EstimatorOptions {
             weights: args.weights.clone(),
+            pose_weights: args.pose_weights.clone(),
             icp: IcpSettings {
                 max_iterations: args.icp_max_iterations,
                 max_correspondence_distance: args

@@ -1,0 +1,141 @@
+//! The RCP network as a daemon estimator: `rcp_model::RcpFlowEstimator` answers flow requests,
+//! `rcp_pose::RcpPoseEstimator` (the paper's registration variant) answers pose requests. Both
+//! keep their weights warm for the daemon's lifetime; the request chooses the iteration count.
+//!
+//! The shipped weights are compiled into the binary so `rcpd --estimator rcp` works from any
+//! directory; `--weights` / `--pose-weights` replace them.
+
+use std::path::{Path, PathBuf};
+
+use rcp_model::RcpFlowEstimator;
+use rcp_pose::RcpPoseEstimator;
+
+use crate::estimator::{Estimate, Estimator, EstimatorError, timed};
+
+/// `weights/rcp-flow.safetensors` as committed when this binary was built.
+pub static SHIPPED_FLOW_WEIGHTS: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../weights/rcp-flow.safetensors"
+));
+
+/// `weights/rcp-pose.safetensors` as committed when this binary was built.
+pub static SHIPPED_POSE_WEIGHTS: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../weights/rcp-pose.safetensors"
+));
+
+/// Why the RCP estimator could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum RcpLoadError {
+    #[error("scene-flow weights ({origin}): {source}")]
+    Flow {
+        origin: String,
+        source: rcp_model::ModelError,
+    },
+    #[error("pose weights ({origin}): {source}")]
+    Pose {
+        origin: String,
+        source: rcp_pose::PoseError,
+    },
+}
+
+pub struct RcpEstimator {
+    flow: RcpFlowEstimator,
+    pose: RcpPoseEstimator,
+}
+
+fn origin(path: Option<&Path>) -> String {
+    path.map_or_else(|| "shipped".to_string(), |p| p.display().to_string())
+}
+
+impl RcpEstimator {
+    /// Loads the flow and pose networks from the given files, or the shipped weights.
+    pub fn load(
+        flow_weights: Option<&PathBuf>,
+        pose_weights: Option<&PathBuf>,
+    ) -> Result<Self, RcpLoadError> {
+        let flow = match flow_weights {
+            Some(p) => RcpFlowEstimator::from_safetensors(p),
+            None => RcpFlowEstimator::from_bytes(SHIPPED_FLOW_WEIGHTS),
+        }
+        .map_err(|source| RcpLoadError::Flow {
+            origin: origin(flow_weights.map(PathBuf::as_path)),
+            source,
+        })?;
+        let pose = match pose_weights {
+            Some(p) => RcpPoseEstimator::from_safetensors(p),
+            None => RcpPoseEstimator::from_bytes(SHIPPED_POSE_WEIGHTS),
+        }
+        .map_err(|source| RcpLoadError::Pose {
+            origin: origin(pose_weights.map(PathBuf::as_path)),
+            source,
+        })?;
+        Ok(Self { flow, pose })
+    }
+}
+
+/// The network's own input range, checked before any tensor is built so the client gets a
+/// message naming the limit rather than a tensor-shape error.
+fn check_sizes(source: &[[f32; 3]], target: &[[f32; 3]]) -> Result<(), EstimatorError> {
+    for (what, cloud) in [("source", source), ("target", target)] {
+        if cloud.len() < rcp_model::MIN_POINTS {
+            return Err(EstimatorError(format!(
+                "the rcp estimator needs at least {} points per cloud; the {what} has {}",
+                rcp_model::MIN_POINTS,
+                cloud.len()
+            )));
+        }
+        if cloud.len() > rcp_model::MAX_POINTS {
+            return Err(EstimatorError(format!(
+                "the rcp estimator takes at most {} points per cloud; the {what} has {}",
+                rcp_model::MAX_POINTS,
+                cloud.len()
+            )));
+        }
+    }
+    Ok(())
+}
+
+impl Estimator for RcpEstimator {
+    fn name(&self) -> &'static str {
+        "rcp"
+    }
+
+    fn flow(
+        &self,
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        iterations: u16,
+        out: &mut [[f32; 3]],
+    ) -> Result<Estimate, EstimatorError> {
+        check_sizes(source, target)?;
+        let (flow, model) = timed(|| self.flow.flow(source, target, iterations as usize));
+        let flow = flow.map_err(|e| EstimatorError(e.to_string()))?;
+        out.copy_from_slice(&flow);
+        Ok(Estimate {
+            transform: None,
+            iterations: iterations as u32,
+            residual: None,
+            preprocess: std::time::Duration::ZERO,
+            model,
+        })
+    }
+
+    fn pose(
+        &self,
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        iterations: u16,
+    ) -> Result<Estimate, EstimatorError> {
+        check_sizes(source, target)?;
+        let (pose, model) = timed(|| self.pose.pose(source, target, iterations as usize));
+        let pose = pose.map_err(|e| EstimatorError(e.to_string()))?;
+        Ok(Estimate {
+            transform: Some(pose),
+            iterations: iterations as u32,
+            residual: None,
+            preprocess: std::time::Duration::ZERO,
+            model,
+        })
+    }
+}
