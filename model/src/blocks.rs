@@ -2,7 +2,7 @@
 //! PointNet++ set_conv. All tensors are channels-last: `[points, channels]`.
 
 use crate::Mode;
-use crate::fused::{BiasAdd, BnAct, GatherSub, InverseIndex, column_stats};
+use crate::fused::{BiasAdd, BnAct, GatherSub, GatherSubRelu, InverseIndex, column_stats};
 use crate::ops::{gather_max, group_max};
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
@@ -48,7 +48,7 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = x.matmul(&self.weight.t()?)?;
         match &self.bias {
-            Some(b) => y.apply_op2(b, BiasAdd),
+            Some(b) => y.apply_op2(b, BiasAdd { relu: false }),
             None => Ok(y),
         }
     }
@@ -117,6 +117,11 @@ impl BatchNorm {
                     rv.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect(),
                     false,
                 )
+            }
+            Mode::EvalInputStats => {
+                let (mean, var) = column_stats(&x)?;
+                let inv = var.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect();
+                (mean, inv, true)
             }
             Mode::Train => {
                 let (mean, var) = column_stats(&x)?;
@@ -242,13 +247,26 @@ impl SetConv {
         group: &Group,
         mode: Mode,
     ) -> Result<Tensor> {
+        if mode == Mode::Eval && self.act {
+            return self.forward_eval(xyz, feats, centres, group);
+        }
+        self.forward_generic(xyz, feats, centres, group, mode)
+    }
+
+    /// The differentiable path (used for training; in Mode::Eval the reference of the
+    /// inference path).
+    pub fn forward_generic(
+        &self,
+        xyz: &Tensor,
+        feats: &Tensor,
+        centres: &Tensor,
+        group: &Group,
+        mode: Mode,
+    ) -> Result<Tensor> {
         let first = &self.convs[0];
-        let w = first.weight();
-        let w_xyz = w.narrow(1, 0, 3)?;
-        let w_f = w.narrow(1, 3, w.dim(1)? - 3)?;
-        // per point: W_xyz x_j + W_f f_j
-        let per_point = (xyz.matmul(&w_xyz.t()?)? + feats.matmul(&w_f.t()?)?)?;
-        let correction = centres.matmul(&w_xyz.t()?)?; // [M, C1]
+        // per point: W [x_j, f_j] (one matmul), per centre: W_xyz c
+        let per_point = Tensor::cat(&[xyz, feats], 1)?.matmul(&first.weight().t()?)?;
+        let correction = centres.matmul(&first.weight().narrow(1, 0, 3)?.t()?)?; // [M, C1]
         let (m, k) = (group.m, group.k);
         if !self.act {
             // max_j (P_j - corr) = max_j P_j - corr: gather and max fused, no K copies.
@@ -269,6 +287,74 @@ impl SetConv {
             x = bn.forward_act(&conv.forward(&x)?, mode, true)?;
         }
         group_max(&x, k)
+    }
+
+    /// Inference path (no gradient): each batch norm folded into its linear layer
+    /// (`W' = diag(scale) W`, bias = shift), centres processed in chunks so the grouped rows stay
+    /// in cache, ReLU fused into the gather and the bias adds, and the maximum taken before the
+    /// last layer's bias and ReLU (both monotone, so the result is the same).
+    fn forward_eval(
+        &self,
+        xyz: &Tensor,
+        feats: &Tensor,
+        centres: &Tensor,
+        group: &Group,
+    ) -> Result<Tensor> {
+        let folded: Vec<(Tensor, Tensor)> = self
+            .convs
+            .iter()
+            .zip(&self.bns)
+            .map(|(conv, bn)| {
+                let (scale, shift) = bn.eval_scale_shift()?;
+                let w = conv.weight().detach().broadcast_mul(&scale.unsqueeze(1)?)?;
+                Ok((w, shift))
+            })
+            .collect::<Result<_>>()?;
+        let (w1, b1) = &folded[0];
+        let per_point = Tensor::cat(&[xyz, feats], 1)?
+            .matmul(&w1.t()?)?
+            .contiguous()?;
+        let corr = centres
+            .matmul(&w1.narrow(1, 0, 3)?.t()?)?
+            .broadcast_sub(b1)?
+            .contiguous()?;
+        let (m, k) = (group.m, group.k);
+        let widest = folded
+            .iter()
+            .map(|(w, _)| w.dim(0).unwrap_or(1))
+            .max()
+            .unwrap_or(1);
+        // about 512 KiB of grouped rows per chunk (stays in L2 for the next matmul)
+        let chunk = ((1usize << 17) / (k * widest)).clamp(1, m.max(1));
+        let wts: Vec<Tensor> = folded.iter().map(|(w, _)| w.t()).collect::<Result<_>>()?;
+        let mut outs = Vec::with_capacity(m.div_ceil(chunk));
+        let mut m0 = 0;
+        while m0 < m {
+            let m1 = (m0 + chunk).min(m);
+            let op = GatherSubRelu {
+                idx: group.idx.clone(),
+                k,
+                m0,
+                m1,
+            };
+            let mut x = per_point.apply_op2_no_bwd(&corr, &op)?;
+            if folded.len() == 1 {
+                outs.push(group_max(&x, k)?);
+            } else {
+                for (wt, (_, b)) in wts.iter().zip(&folded).skip(1).take(folded.len() - 2) {
+                    x = x.matmul(wt)?.apply_op2_no_bwd(b, &BiasAdd { relu: true })?;
+                }
+                let y = x.matmul(wts.last().unwrap())?;
+                let (_, b) = folded.last().unwrap();
+                outs.push(group_max(&y, k)?.apply_op2_no_bwd(b, &BiasAdd { relu: true })?);
+            }
+            m0 = m1;
+        }
+        if outs.len() == 1 {
+            Ok(outs.pop().unwrap())
+        } else {
+            Tensor::cat(&outs, 0)
+        }
     }
 
     /// Floating-point operations of the linear layers of one forward (n points, m centres, k).
@@ -348,5 +434,64 @@ impl Interp {
             .reshape((self.q, 3, c))?
             .broadcast_mul(&self.w)?
             .sum(1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn set_conv_inference_path_equals_the_differentiable_one() -> Result<()> {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let conv = SetConv::new(vb.pp("sc"), 5, &[16, 24, 8], true)?;
+        let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        // non-trivial batch-norm parameters and running statistics (negative scales included)
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            let n = var.elem_count();
+            let vals: Vec<f32> = (0..n)
+                .map(|_| {
+                    if name.ends_with("running_var") {
+                        r.random_range(0.2..2.0)
+                    } else {
+                        r.random_range(-1.0..1.0)
+                    }
+                })
+                .collect();
+            var.set(&Tensor::from_vec(vals, var.shape(), &Device::Cpu)?)?;
+        }
+        let pts: Vec<[f32; 3]> = (0..300)
+            .map(|_| {
+                [
+                    r.random_range(-1.0..1.0),
+                    r.random_range(-1.0..1.0),
+                    r.random_range(-1.0..1.0),
+                ]
+            })
+            .collect();
+        let centres: Vec<[f32; 3]> = pts.iter().step_by(3).copied().collect();
+        let (idx, _) = crate::neighbors::knn(&pts, &centres, 12);
+        let g = Group::new(idx, 12, pts.len())?;
+        let feats = Tensor::from_vec(
+            (0..300 * 5)
+                .map(|_| r.random_range(-1f32..1.0))
+                .collect::<Vec<_>>(),
+            (300, 5),
+            &Device::Cpu,
+        )?;
+        let xyz = points_tensor(&pts, DType::F32)?;
+        let c = points_tensor(&centres, DType::F32)?;
+        let fast = conv.forward(&xyz, &feats, &c, &g, Mode::Eval)?;
+        let reference = conv.forward_generic(&xyz, &feats, &c, &g, Mode::Eval)?;
+        let d = (fast - reference)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        assert!(d < 1e-5, "inference path differs by {d}");
+        Ok(())
     }
 }

@@ -1,7 +1,7 @@
 //! In-process inference: load weights once, estimate flow for point slices.
 
 use crate::blocks::{points_tensor, tensor_points};
-use crate::weights::{ModelError, check_weights, seeded_init};
+use crate::weights::{ModelError, NORM_FROM_INPUT_KEY, check_weights, seeded_init};
 use crate::{Mode, RcpConfig, SceneFlowNet};
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
@@ -11,6 +11,7 @@ use std::path::Path;
 pub struct RcpFlowEstimator {
     net: SceneFlowNet,
     config: RcpConfig,
+    norm_from_input: bool,
 }
 
 impl RcpFlowEstimator {
@@ -18,9 +19,20 @@ impl RcpFlowEstimator {
         let w = check_weights(bytes)?;
         let vb = VarBuilder::from_tensors(w.tensors, DType::F32, &Device::Cpu);
         let net = SceneFlowNet::new(vb, &w.config)?;
+        let norm_from_input = match w.metadata.get(NORM_FROM_INPUT_KEY).map(String::as_str) {
+            None | Some("false") => false,
+            Some("true") => true,
+            Some(other) => {
+                return Err(ModelError::Metadata {
+                    key: NORM_FROM_INPUT_KEY.into(),
+                    problem: format!("expected true or false, found `{other}`"),
+                });
+            }
+        };
         Ok(Self {
             net,
             config: w.config,
+            norm_from_input,
         })
     }
 
@@ -54,7 +66,13 @@ impl RcpFlowEstimator {
         Ok(Self {
             net,
             config: config.clone(),
+            norm_from_input: false,
         })
+    }
+
+    /// Switches between the running estimates and each cloud's own statistics at inference.
+    pub fn set_norm_from_input(&mut self, on: bool) {
+        self.norm_from_input = on;
     }
 
     pub fn config(&self) -> &RcpConfig {
@@ -74,7 +92,12 @@ impl RcpFlowEstimator {
     ) -> Result<Vec<[f32; 3]>, ModelError> {
         let s = points_tensor(src, DType::F32)?;
         let t = points_tensor(tgt, DType::F32)?;
-        let preds = self.net.forward(&s, &t, iterations, Mode::Eval)?;
+        let mode = if self.norm_from_input {
+            Mode::EvalInputStats
+        } else {
+            Mode::Eval
+        };
+        let preds = self.net.forward(&s, &t, iterations, mode)?;
         Ok(tensor_points(
             preds.last().expect("at least the initial flow"),
         )?)

@@ -14,6 +14,16 @@ use std::sync::Arc;
 
 const ROW_CHUNK: usize = 512;
 
+/// An output buffer of `n` floats that the caller overwrites completely: skipping the zero fill
+/// saves a full pass over memory (f32/f64 have no invalid bit patterns).
+#[allow(clippy::uninit_vec)]
+fn output<T: WithDType>(n: usize) -> Vec<T> {
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: every caller writes all n elements before the buffer is read.
+    unsafe { v.set_len(n) };
+    v
+}
+
 fn contiguous<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
     let data = s.as_slice::<T>()?;
     match l.contiguous_offsets() {
@@ -268,7 +278,7 @@ fn bn_bwd<T: WithDType>(
             cc[j] = T::from_f64(-k * dbeta[j] / rf - bj * op.mean[j]);
         }
     }
-    let mut dx = vec![zero; x.len()];
+    let mut dx = output::<T>(x.len());
     dx.par_chunks_mut(c * 64).enumerate().for_each(|(ci, out)| {
         let base = ci * 64 * c;
         for (o, i) in out.iter_mut().zip(base..) {
@@ -315,14 +325,27 @@ pub struct GatherSub {
 }
 
 fn gather_sub_fwd<T: WithDType>(x: &[T], corr: &[T], c: usize, idx: &[u32], k: usize) -> Vec<T> {
-    let mut out = vec![T::zero(); idx.len() * c];
+    gather_sub_relu_fwd(x, corr, c, idx, k, false)
+}
+
+fn gather_sub_relu_fwd<T: WithDType>(
+    x: &[T],
+    corr: &[T],
+    c: usize,
+    idx: &[u32],
+    k: usize,
+    relu: bool,
+) -> Vec<T> {
+    let zero = T::zero();
+    let mut out = output::<T>(idx.len() * c);
     out.par_chunks_mut(k * c).enumerate().for_each(|(m, o)| {
         let cr = &corr[m * c..(m + 1) * c];
         for (j, orow) in o.chunks_mut(c).enumerate() {
             let src = idx[m * k + j] as usize;
             let xr = &x[src * c..(src + 1) * c];
             for q in 0..c {
-                orow[q] = xr[q] - cr[q];
+                let v = xr[q] - cr[q];
+                orow[q] = if relu && v < zero { zero } else { v };
             }
         }
     });
@@ -423,17 +446,77 @@ impl CustomOp2 for GatherSub {
     }
 }
 
-/// `y = x + b` for `x [R, C]`, `b [C]`, with the bias gradient as a parallel column sum.
-#[derive(Clone, Copy, Debug)]
-pub struct BiasAdd;
+/// Inference form of [`GatherSub`] for centres `m0..m1` with a ReLU:
+/// `out = relu(x[idx[m*k + j]] - corr[m])`, no backward.
+#[derive(Clone, Debug)]
+pub struct GatherSubRelu {
+    pub idx: Arc<Vec<u32>>,
+    pub k: usize,
+    pub m0: usize,
+    pub m1: usize,
+}
 
-fn bias_fwd<T: WithDType>(x: &[T], b: &[T]) -> Vec<T> {
+impl CustomOp2 for GatherSubRelu {
+    fn name(&self) -> &'static str {
+        "gather-sub-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, c) = l1.shape().dims2()?;
+        let (m, c2) = l2.shape().dims2()?;
+        let (k, m0, m1) = (self.k, self.m0, self.m1);
+        if c != c2 || m * k != self.idx.len() || m1 > m || m0 > m1 {
+            bail!(
+                "gather-sub-relu: shapes [{n},{c}] / [{m},{c2}] do not fit {} indices, k={k}, centres {m0}..{m1}",
+                self.idx.len()
+            );
+        }
+        let idx = &self.idx[m0 * k..m1 * k];
+        let out = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(gather_sub_relu_fwd(
+                contiguous::<f32>(s1, l1, "gather-sub-relu")?,
+                &contiguous::<f32>(s2, l2, "gather-sub-relu")?[m0 * c..m1 * c],
+                c,
+                idx,
+                k,
+                true,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(gather_sub_relu_fwd(
+                contiguous::<f64>(s1, l1, "gather-sub-relu")?,
+                &contiguous::<f64>(s2, l2, "gather-sub-relu")?[m0 * c..m1 * c],
+                c,
+                idx,
+                k,
+                true,
+            )),
+            _ => bail!("gather-sub-relu: only f32 and f64 are supported"),
+        };
+        Ok((out, Shape::from(((m1 - m0) * k, c))))
+    }
+}
+
+/// `y = x + b` (then a ReLU with `relu`) for `x [R, C]`, `b [C]`, with the bias gradient as a
+/// parallel column sum.
+#[derive(Clone, Copy, Debug)]
+pub struct BiasAdd {
+    pub relu: bool,
+}
+
+fn bias_fwd<T: WithDType>(x: &[T], b: &[T], relu: bool) -> Vec<T> {
     let c = b.len();
     let mut y = x.to_vec();
+    let zero = T::zero();
     y.par_chunks_mut(c * 64).for_each(|o| {
         for row in o.chunks_mut(c) {
             for (v, bb) in row.iter_mut().zip(b) {
-                *v += *bb;
+                let s = *v + *bb;
+                *v = if relu && s < zero { zero } else { s };
             }
         }
     });
@@ -463,10 +546,12 @@ impl CustomOp2 for BiasAdd {
             CpuStorage::F32(_) => CpuStorage::F32(bias_fwd(
                 contiguous::<f32>(s1, l1, "bias-add")?,
                 contiguous::<f32>(s2, l2, "bias-add")?,
+                self.relu,
             )),
             CpuStorage::F64(_) => CpuStorage::F64(bias_fwd(
                 contiguous::<f64>(s1, l1, "bias-add")?,
                 contiguous::<f64>(s2, l2, "bias-add")?,
+                self.relu,
             )),
             _ => bail!("bias-add: only f32 and f64 are supported"),
         };
@@ -480,6 +565,9 @@ impl CustomOp2 for BiasAdd {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        if self.relu {
+            bail!("bias-add with ReLU is an inference op (no backward)");
+        }
         let (r, c) = grad.dims2()?;
         macro_rules! go {
             ($t:ty) => {{
@@ -650,7 +738,9 @@ mod tests {
             }
         }
         let b = Var::from_vec(vec![1.0, 2.0, 3.0], 3, &dev)?;
-        let y = x.as_tensor().apply_op2(b.as_tensor(), BiasAdd)?;
+        let y = x
+            .as_tensor()
+            .apply_op2(b.as_tensor(), BiasAdd { relu: false })?;
         assert_eq!(
             y.to_vec2::<f64>()?,
             x.as_tensor()

@@ -67,10 +67,14 @@ impl Default for RcpConfig {
     }
 }
 
-/// Train: batch statistics in the batch norms (and their running estimates updated);
-/// Eval: the running estimates.
+/// How the batch norms normalise.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
+    /// Batch statistics of the input, running estimates updated; differentiable.
     Train,
+    /// Running estimates, inference-only fast path in the set_convs (no backward).
     Eval,
+    /// Inference with each cloud's own batch statistics (what training with batch 1 sees),
+    /// running estimates untouched. Slower than Eval (no batch-norm folding).
+    EvalInputStats,
 }

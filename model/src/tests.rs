@@ -267,6 +267,16 @@ fn train_mode_updates_running_statistics_and_eval_uses_them() -> Result<()> {
     assert_ne!(before, after);
     let e2 = net.forward(&s, &t, 0, Mode::Eval)?;
     assert!(max_abs_diff(&e1[0], &e2[0]) > 0.0);
+    // input statistics at inference: like Train, but the running estimates stay
+    let i1 = net.forward(&s, &t, 1, Mode::EvalInputStats)?;
+    assert_eq!(
+        after,
+        vm.data().lock().unwrap()[name]
+            .as_tensor()
+            .to_vec1::<f32>()?
+    );
+    let t1 = net.forward(&s, &t, 1, Mode::Train)?;
+    assert!(max_abs_diff(&i1[1], &t1[1]) < 1e-5);
     Ok(())
 }
 

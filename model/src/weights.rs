@@ -11,6 +11,9 @@ use std::path::{Path, PathBuf};
 
 /// Version of the weight file layout written into the metadata under `format_version`.
 pub const FORMAT_VERSION: &str = "1";
+/// Metadata key (`true`/`false`, default false): the estimator normalises with each cloud's own
+/// statistics ([`crate::Mode::EvalInputStats`]) instead of the running estimates.
+pub const NORM_FROM_INPUT_KEY: &str = "norm_from_input";
 /// Value of the metadata key `format`.
 pub const FORMAT_NAME: &str = "rcp-scene-flow";
 

@@ -1,0 +1,117 @@
+//! RCP network inference benches (issue 3): per stage and end to end at 8192 + 8192 points,
+//! with a plain matmul measured in the same run as the reference rate. Criterion's throughput is
+//! set to the stage's floating-point operations, so "elem/s" reads as FLOP/s.
+//!
+//! `cargo bench -p rcp-benches --bench model` (MIMALLOC_PURGE_DELAY=-1 keeps freed pages).
+
+use candle_core::{DType, Device, Tensor};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use rand::{Rng, SeedableRng};
+use rcp_model::blocks::{Interp, points_tensor};
+use rcp_model::{Mode, RcpConfig, RcpFlowEstimator};
+use std::hint::black_box;
+use std::time::Duration;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+const N: usize = 8192;
+
+/// A street-like scene: ground plane plus a few boxes of points (deterministic).
+fn scene(n: usize, seed: u64) -> Vec<[f32; 3]> {
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|i| {
+            if i % 3 == 0 {
+                [r.random_range(-10.0..10.0), -1.5, r.random_range(2.0..30.0)]
+            } else {
+                let c = (i % 7) as f32 * 2.5 - 7.0;
+                [
+                    c + r.random_range(-0.8..0.8),
+                    r.random_range(-1.5..1.0),
+                    8.0 + c + r.random_range(-0.8..0.8),
+                ]
+            }
+        })
+        .collect()
+}
+
+fn clouds() -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let src = scene(N, 1);
+    let tgt = scene(N, 2)
+        .iter()
+        .map(|p| [p[0] + 0.3, p[1], p[2] + 0.5])
+        .collect();
+    (src, tgt)
+}
+
+fn matmul_reference(c: &mut Criterion) {
+    let a = Tensor::ones((4096, 256), DType::F32, &Device::Cpu).unwrap();
+    let b = Tensor::ones((256, 256), DType::F32, &Device::Cpu).unwrap();
+    let mut g = c.benchmark_group("model/matmul_reference");
+    g.throughput(Throughput::Elements(2 * 4096 * 256 * 256));
+    g.bench_function("4096x256@256x256", |bch| {
+        bch.iter(|| black_box(a.matmul(&b).unwrap()))
+    });
+    g.finish();
+}
+
+fn stages(c: &mut Criterion) {
+    let est = RcpFlowEstimator::with_seed(1, &RcpConfig::default()).unwrap();
+    let net = est.net();
+    let (src, tgt) = clouds();
+    let pair = net.prepare(&src, &tgt, Mode::Eval).unwrap();
+    let (ff, fi, fit) = net.flops(&pair);
+    println!(
+        "GFLOP at {N}+{N}: features {:.2}, initial flow {:.2}, one iteration {:.2}; end to end 0 / 7 / 14 iterations: {:.2} / {:.2} / {:.2}",
+        ff as f64 / 1e9,
+        fi as f64 / 1e9,
+        fit as f64 / 1e9,
+        (ff + fi) as f64 / 1e9,
+        (ff + fi + 7 * fit) as f64 / 1e9,
+        (ff + fi + 14 * fit) as f64 / 1e9
+    );
+    let mut g = c.benchmark_group("model/stage");
+    g.sample_size(10).measurement_time(Duration::from_secs(8));
+    g.throughput(Throughput::Elements(ff));
+    g.bench_function("features (sampling, kNN, both clouds)", |b| {
+        b.iter(|| black_box(net.prepare(&src, &tgt, Mode::Eval).unwrap()))
+    });
+    g.throughput(Throughput::Elements(fi));
+    g.bench_function("initial flow", |b| {
+        b.iter(|| black_box(net.initial_flow(&pair, Mode::Eval, true).unwrap()))
+    });
+    let (_, st) = net.initial_flow(&pair, Mode::Eval, true).unwrap();
+    let st = st.unwrap();
+    g.throughput(Throughput::Elements(fit));
+    g.bench_function("one iteration", |b| {
+        b.iter(|| {
+            let mut s = st.clone();
+            black_box(net.iteration(&pair, &mut s, Mode::Eval).unwrap())
+        })
+    });
+    let l = &pair.src.levels;
+    let flow_lr = Tensor::ones((l.p4.len(), 3), DType::F32, &Device::Cpu).unwrap();
+    g.throughput(Throughput::Elements(2 * 3 * 3 * N as u64));
+    g.bench_function("interpolation 1/4 -> all (3-NN weights + apply)", |b| {
+        b.iter(|| {
+            let i = Interp::new(&l.p4, &l.p1, DType::F32).unwrap();
+            black_box(i.forward(&flow_lr).unwrap())
+        })
+    });
+    g.finish();
+
+    let mut g = c.benchmark_group("model/end_to_end");
+    g.sample_size(10).measurement_time(Duration::from_secs(20));
+    for iters in [0usize, 7, 14] {
+        g.throughput(Throughput::Elements(ff + fi + iters as u64 * fit));
+        g.bench_function(format!("{N}+{N} points, {iters} iterations"), |b| {
+            b.iter(|| black_box(est.flow(&src, &tgt, iters).unwrap()))
+        });
+    }
+    g.finish();
+    let _ = points_tensor(&src, DType::F32);
+}
+
+criterion_group!(benches, matmul_reference, stages);
+criterion_main!(benches);
