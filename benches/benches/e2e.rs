@@ -151,6 +151,8 @@ fn e2e(c: &mut Criterion) {
     let target = cloud(POINTS, 0.2);
 
     let mut group = c.benchmark_group(format!("e2e_{}", daemon.estimator));
+    // The RCP network takes seconds per request: a fixed count per sample, not a linear ramp.
+    group.sampling_mode(SamplingMode::Flat);
     group.sample_size(10);
     group.warm_up_time(Duration::from_secs(2));
     group.measurement_time(Duration::from_secs(10));
