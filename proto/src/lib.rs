@@ -258,6 +258,13 @@ pub struct ServiceStats {
     pub busy_workers: u32,
     /// Clients connected to the service right now.
     pub clients: u32,
+    /// Flow and pose requests served ok since start whose server time is in
+    /// [`ServiceStats::server_latency_us`].
+    pub latency_samples: u32,
+    /// Server time (receipt to reply, the response header's `total_us`) of the flow and pose
+    /// requests served ok since start, microseconds: p50, p90, p99, p99.9, max. Zero until the
+    /// first one.
+    pub server_latency_us: [u32; 5],
     pub _reserved: u32,
 }
 

@@ -61,14 +61,58 @@ pub enum DaemonError {
 }
 
 /// Counters behind the `stats` task.
-#[derive(Default)]
 struct Counters {
     served_ok: AtomicU64,
     errors: [AtomicU64; rcp_proto::ERROR_SLOTS],
     busy_workers: AtomicU32,
+    /// Server time of flow/pose requests served ok (1 us .. 1 h, 3 significant digits: 40 KB),
+    /// behind a mutex taken once per heavy request and once per `stats` call.
+    latency: std::sync::Mutex<hdrhistogram::Histogram<u64>>,
+}
+
+impl Default for Counters {
+    fn default() -> Self {
+        Counters {
+            served_ok: AtomicU64::default(),
+            errors: Default::default(),
+            busy_workers: AtomicU32::default(),
+            latency: std::sync::Mutex::new(
+                hdrhistogram::Histogram::new_with_bounds(1, 3_600_000_000, 3)
+                    .expect("valid histogram bounds"),
+            ),
+        }
+    }
 }
 
 impl Counters {
+    /// Records the server time of a flow/pose request that was served ok.
+    fn record_latency(&self, total_us: u32) {
+        if let Ok(mut h) = self.latency.lock() {
+            h.saturating_record(u64::from(total_us.max(1)));
+        }
+    }
+
+    /// (samples, [p50, p90, p99, p99.9, max]) of the recorded server times.
+    fn latency_summary(&self) -> (u32, [u32; 5]) {
+        let Ok(h) = self.latency.lock() else {
+            return (0, [0; 5]);
+        };
+        if h.is_empty() {
+            return (0, [0; 5]);
+        }
+        let at = |q: f64| h.value_at_quantile(q).min(u64::from(u32::MAX)) as u32;
+        (
+            h.len().min(u64::from(u32::MAX)) as u32,
+            [
+                at(0.5),
+                at(0.9),
+                at(0.99),
+                at(0.999),
+                h.max().min(u64::from(u32::MAX)) as u32,
+            ],
+        )
+    }
+
     fn count(&self, status: u32) {
         if status == ErrorCode::Ok as u32 {
             self.served_ok.fetch_add(1, Ordering::Relaxed);
@@ -402,6 +446,7 @@ fn stats(shared: &Shared, service: &layout::RcpService, queue: &FairQueue<Job>) 
     for (slot, counter) in errors_by_code.iter_mut().zip(&c.errors) {
         *slot = counter.load(Ordering::Relaxed);
     }
+    let (latency_samples, server_latency_us) = c.latency_summary();
     ServiceStats {
         uptime_ms: shared.started.elapsed().as_millis() as u64,
         served_ok: c.served_ok.load(Ordering::Relaxed),
@@ -409,6 +454,8 @@ fn stats(shared: &Shared, service: &layout::RcpService, queue: &FairQueue<Job>) 
         queue_depth: queue.len() as u32,
         busy_workers: c.busy_workers.load(Ordering::Relaxed),
         clients: service.dynamic_config().number_of_clients() as u32,
+        latency_samples,
+        server_latency_us,
         _reserved: 0,
     }
 }
@@ -499,6 +546,7 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>) {
     match loan.send() {
         Ok(()) => {
             shared.counters.count(ErrorCode::Ok as u32);
+            shared.counters.record_latency(timings.total_us);
             layout::notify_client(notifier, header.reply_token);
             debug!(
                 queue_us = timings.queue_wait_us,

@@ -43,7 +43,16 @@ fn four_concurrent_clients_each_get_their_own_answer() {
     }
     let mut client = Client::connect(&service, Duration::from_secs(5)).unwrap();
     // Each client: one info at connect + 8 requests; plus this client's connect.
-    assert_eq!(client.stats().unwrap().served_ok, 4 * (8 + 1) + 1);
+    let stats = client.stats().unwrap();
+    assert_eq!(stats.served_ok, 4 * (8 + 1) + 1);
+    // The 32 flow/pose requests (not the info calls) are in the server-time percentiles.
+    assert_eq!(stats.latency_samples, 4 * 8);
+    let [p50, p90, p99, p999, max] = stats.server_latency_us;
+    assert!(
+        0 < p50 && p50 <= p90 && p90 <= p99 && p99 <= p999 && p999 <= max,
+        "{:?}",
+        stats.server_latency_us
+    );
 }
 
 #[test]

@@ -143,8 +143,16 @@ fn rcpctl_ping_flow_and_pose_with_files() {
     assert!(!ok);
     assert!(err.contains("bad.npy"), "{err}");
 
-    let (ok, _, err) = rcpctl(&["stats", "--service", &service]);
+    let (ok, out, err) = rcpctl(&["stats", "--service", &service, "--json"]);
     assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let latency = &v["server_latency_us"];
+    assert!(latency["samples"].as_u64().unwrap() >= 2, "{v}");
+    assert!(latency["p50"].as_u64().unwrap() > 0, "{v}");
+    assert!(
+        latency["max"].as_u64().unwrap() >= latency["p99"].as_u64().unwrap(),
+        "{v}"
+    );
 }
 
 #[test]

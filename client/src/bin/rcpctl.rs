@@ -297,6 +297,14 @@ fn run(args: &Args) -> Result<(), String> {
                         "queue_depth": s.queue_depth,
                         "busy_workers": s.busy_workers,
                         "clients": s.clients,
+                        "server_latency_us": {
+                            "samples": s.latency_samples,
+                            "p50": s.server_latency_us[0],
+                            "p90": s.server_latency_us[1],
+                            "p99": s.server_latency_us[2],
+                            "p99.9": s.server_latency_us[3],
+                            "max": s.server_latency_us[4],
+                        },
                     })
                 );
             } else {
@@ -305,14 +313,16 @@ fn run(args: &Args) -> Result<(), String> {
                     .filter(|(_, v)| v.as_u64() != Some(0))
                     .map(|(k, v)| format!("{k}={v}"))
                     .collect();
+                let [p50, p90, p99, p999, max] = s.server_latency_us;
                 println!(
-                    "uptime {:.1} s, served ok {}, errors [{}], queue depth {}, busy workers {}, clients {}",
+                    "uptime {:.1} s, served ok {}, errors [{}], queue depth {}, busy workers {}, clients {}\nserver time of {} flow/pose requests (us): p50 {p50} p90 {p90} p99 {p99} p99.9 {p999} max {max}",
                     s.uptime_ms as f64 / 1e3,
                     s.served_ok,
                     nonzero.join(" "),
                     s.queue_depth,
                     s.busy_workers,
-                    s.clients
+                    s.clients,
+                    s.latency_samples,
                 );
             }
             Ok(())
