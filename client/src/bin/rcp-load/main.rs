@@ -155,9 +155,13 @@ fn run(args: &Args) -> Result<ExitCode, String> {
         options,
     };
 
-    // A separate client for the daemon's counters, so the load clients' numbers are untouched.
-    let mut observer = Client::connect_with(&args.service, options).map_err(|e| e.to_string())?;
-    let before = observer.stats().ok();
+    // A separate client reads the daemon's counters before and after the run, so the load
+    // clients' numbers are untouched. It is dropped during the run so that it does not hold one
+    // of the daemon's `--max-clients` slots: `--clients` may equal that limit.
+    let before = Client::connect_with(&args.service, options)
+        .map_err(|e| e.to_string())?
+        .stats()
+        .ok();
 
     let pairs = Arc::new(pairs);
     let gate = Arc::new(StartGate::new(args.clients));
@@ -180,7 +184,9 @@ fn run(args: &Args) -> Result<ExitCode, String> {
         .map(|h| h.join().map_err(|_| "a client thread panicked".to_string()))
         .collect::<Result<_, _>>()?;
 
-    let after = observer.stats().ok();
+    let after = Client::connect_with(&args.service, options)
+        .and_then(|mut observer| observer.stats())
+        .ok();
     let daemon = match (before, after) {
         (Some(b), Some(a)) => stats_delta(&b, &a),
         _ => Value::Null,
@@ -219,7 +225,7 @@ fn run(args: &Args) -> Result<ExitCode, String> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// The daemon's counters over the run (the observer's own two stats calls included).
+/// The daemon's counters over the run (the observer's own connects and stats calls included).
 fn stats_delta(before: &ServiceStats, after: &ServiceStats) -> Value {
     let mut errors = serde_json::Map::new();
     for code in ErrorCode::ALL {
