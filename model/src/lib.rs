@@ -36,7 +36,7 @@ pub use estimator::RcpFlowEstimator;
 pub use net::{MAX_ITERATIONS, MAX_POINTS, MIN_POINTS, SceneFlowNet};
 pub use weights::{
     FORMAT_VERSION, ModelError, load_scene_flow, load_scene_flow_bytes, parameter_count,
-    save_weights, seeded_init, trainable_vars,
+    save_weights, seeded_init, trainable_vars, training_init,
 };
 
 /// Hyper-parameters that are not weight shapes. `Default` = the released code.
@@ -53,6 +53,12 @@ pub struct RcpConfig {
     pub neighbourhood_radius: f32,
     /// Weight of the soft closest-point offset in the auxiliary flow. Default 0.1.
     pub auxiliary_step: f64,
+    /// Multiply the matched flow of the 1/32 level by a learned scalar
+    /// (`feature_matching.gate`, initialised to 0) before the refinement. Default false (the
+    /// released code). With few training steps the matching of untrained features gives
+    /// metre-sized, wrong flows that the refinement has to undo first; the gate lets the
+    /// network open the matching path once the (directly supervised) matching is useful.
+    pub gated_matching: bool,
 }
 
 impl Default for RcpConfig {
@@ -63,6 +69,7 @@ impl Default for RcpConfig {
             neighbourhood: 6,
             neighbourhood_radius: 3.5,
             auxiliary_step: 0.1,
+            gated_matching: false,
         }
     }
 }

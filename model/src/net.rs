@@ -254,6 +254,8 @@ pub struct FeatureMatching {
     epsilon: Tensor,
     /// mass regularisation of the unbalanced Sinkhorn (used only with iterations > 0)
     gamma: Tensor,
+    /// learned weight of the matched flow (`RcpConfig::gated_matching`)
+    gate: Option<Tensor>,
     extract_glob: FeatureExtractionGlobal,
     sa1: SetConv,
     sa2: SetConv,
@@ -267,6 +269,11 @@ impl FeatureMatching {
         Ok(Self {
             epsilon: vb.get_with_hints(1, "epsilon", Init::Const(0.0))?,
             gamma: vb.get_with_hints(1, "gamma", Init::Const(0.0))?,
+            gate: if cfg.gated_matching {
+                Some(vb.get_with_hints(1, "gate", Init::Const(0.0))?)
+            } else {
+                None
+            },
             extract_glob: FeatureExtractionGlobal::new(vb.pp("extract_glob"))?,
             sa1: SetConv::new(vb.pp("sa1"), 3, &[32, 32, 64], true)?,
             sa2: SetConv::new(vb.pp("sa2"), 64, &[64, 64, 128], true)?,
@@ -307,7 +314,8 @@ impl FeatureMatching {
         sinkhorn(&kernel, &eps, &self.gamma, self.sinkhorn_iterations)
     }
 
-    /// Returns (flow at every source point, flow at the 1/4 level).
+    /// Returns (flow at every source point, flow at the 1/4 level, the matched flow of the 1/32
+    /// level interpolated to every source point before any gate: what the matching alone says).
     pub fn forward(
         &self,
         sp: &Pyramid,
@@ -316,12 +324,16 @@ impl FeatureMatching {
         f_src: &Tensor,
         f_tgt: &Tensor,
         mode: Mode,
-    ) -> Result<(Tensor, Tensor)> {
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let g_src = self.extract_glob.forward(sp, f_src, mode)?;
         let g_tgt = self.extract_glob.forward(tp, f_tgt, mode)?;
         let plan = self.transport(&sp.p32, &tp.p32, &g_src, &g_tgt)?;
         let row_sum = plan.sum_keepdim(1)?;
-        let flow32 = (plan.matmul(&tp.t32)?.broadcast_div(&(row_sum + 1e-6)?)? - &sp.t32)?;
+        let matched = (plan.matmul(&tp.t32)?.broadcast_div(&(row_sum + 1e-6)?)? - &sp.t32)?;
+        let flow32 = match &self.gate {
+            Some(g) => matched.broadcast_mul(g)?,
+            None => matched.clone(),
+        };
         // refine up the source levels: 1/32 -> 1/16 -> 1/8 -> 1/4
         let x = sx.i32_16.forward(&flow32)?;
         let x = self.sa1.forward(&sp.t16, &x, &sp.t16, &sx.g16_16, mode)?;
@@ -333,7 +345,7 @@ impl FeatureMatching {
             .forward(&sp.levels.t4, &x, &sx.g4_32, mode)?;
         let flow = (sx.i4_1.forward(&residual)? + sx.i32_1.forward(&flow32)?)?;
         let flow_lr = (residual + sx.i32_4.forward(&flow32)?)?;
-        Ok((flow, flow_lr))
+        Ok((flow, flow_lr, sx.i32_1.forward(&matched)?))
     }
 
     pub fn flops(&self, sp: &Pyramid, tp: &Pyramid, sx: &SourceContext) -> u64 {
@@ -665,11 +677,23 @@ impl SceneFlowNet {
         mode: Mode,
         with_state: bool,
     ) -> Result<(Tensor, Option<IterState>)> {
-        let (flow, flow_lr) = self
+        let (flow, state, _) = self.initial_flow_and_matching(s, mode, with_state)?;
+        Ok((flow, state))
+    }
+
+    /// [`Self::initial_flow`] and the matched flow alone (see [`FeatureMatching::forward`]),
+    /// which the trainer supervises directly.
+    pub fn initial_flow_and_matching(
+        &self,
+        s: &PairState,
+        mode: Mode,
+        with_state: bool,
+    ) -> Result<(Tensor, Option<IterState>, Tensor)> {
+        let (flow, flow_lr, matched) = self
             .feature_matching
             .forward(&s.src, &s.tgt, &s.sx, &s.f_src, &s.f_tgt, mode)?;
         if !with_state {
-            return Ok((flow, None));
+            return Ok((flow, None, matched));
         }
         let l = &s.src.levels;
         let hidden = self.gru.hidden_init(&l.t4, &s.f_src, &s.sx, mode)?;
@@ -686,6 +710,7 @@ impl SceneFlowNet {
                 warped,
                 warped_lr,
             }),
+            matched,
         ))
     }
 
@@ -731,20 +756,31 @@ impl SceneFlowNet {
         iterations: usize,
         mode: Mode,
     ) -> Result<Vec<Tensor>> {
+        Ok(self.forward_with_matching(src, tgt, iterations, mode)?.0)
+    }
+
+    /// [`Self::forward`] and the matched flow alone at every source point (training).
+    pub fn forward_with_matching(
+        &self,
+        src: &Tensor,
+        tgt: &Tensor,
+        iterations: usize,
+        mode: Mode,
+    ) -> Result<(Vec<Tensor>, Tensor)> {
         if iterations > MAX_ITERATIONS {
             bail!("iterations: {iterations} requested, at most {MAX_ITERATIONS}");
         }
         let src_pts = check_cloud(src, "source cloud")?;
         let tgt_pts = check_cloud(tgt, "target cloud")?;
         let s = self.prepare(&src_pts, &tgt_pts, mode)?;
-        let (flow0, st) = self.initial_flow(&s, mode, iterations > 0)?;
+        let (flow0, st, matched) = self.initial_flow_and_matching(&s, mode, iterations > 0)?;
         let mut out = vec![flow0];
         if let Some(mut st) = st {
             for _ in 0..iterations {
                 out.push(self.iteration(&s, &mut st, mode)?);
             }
         }
-        Ok(out)
+        Ok((out, matched))
     }
 
     /// GFLOP counts (linear layers, attention, matching) per stage for a pair already prepared:

@@ -494,3 +494,58 @@ fn weights_round_trip_bit_exact_and_strict_loading() -> Result<()> {
     ));
     Ok(())
 }
+
+#[test]
+fn training_init_starts_each_iteration_at_the_identity_and_gates_the_matching() -> Result<()> {
+    let cfg = RcpConfig {
+        gated_matching: true,
+        ..RcpConfig::default()
+    };
+    let vm = VarMap::new();
+    let net = SceneFlowNet::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &cfg)?;
+    crate::weights::training_init(&vm, 5)?;
+    let src = scene(256, 1);
+    let tgt = moved(&scene(256, 2), [0.3, 0.0, 0.2]);
+    let (src_t, tgt_t) = (
+        points_tensor(&src, DType::F32)?,
+        points_tensor(&tgt, DType::F32)?,
+    );
+    let (preds, matched) = net.forward_with_matching(&src_t, &tgt_t, 2, Mode::Train)?;
+    // zeroed flow heads: prediction 0 is exactly zero (gate 0, zero residual) and so is every
+    // iteration's change, while the matching alone still proposes a flow of its own
+    assert_eq!(max_abs_diff(&preds[0], &preds[0].zeros_like()?), 0.0);
+    assert_eq!(max_abs_diff(&preds[2], &preds[0]), 0.0);
+    assert!(max_abs_diff(&matched, &matched.zeros_like()?) > 1e-3);
+    // the gate and the matching features are reached by a loss on the matched flow and the
+    // predictions (an iteration starts from detached positions, so prediction 0 carries the gate)
+    let loss = ((&matched - 0.1)?.abs()?.mean_all()?
+        + (&preds[0] - 0.1)?.sqr()?.mean_all()?
+        + (&preds[2] - 0.1)?.sqr()?.mean_all()?)?;
+    let grads = loss.backward()?;
+    let data = vm.data().lock().unwrap();
+    for name in [
+        "feature_matching.gate",
+        "feature_matching.epsilon",
+        "feature_matching.extract_glob.sa3.mlp_convs.0.weight",
+        "flow_regressor.fc.2.weight",
+    ] {
+        let g = grads.get(data[name].as_tensor());
+        assert!(g.is_some(), "{name} gets no gradient");
+    }
+    drop(data);
+    // the gate is part of the weight file and the configuration round-trips
+    let dir = std::env::temp_dir().join(format!("rcp-gated-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("w.safetensors");
+    save_weights(&vm, &cfg, &path, &HashMap::new()).unwrap();
+    let (_, vm2, cfg2) = load_scene_flow(&path, DType::F32).unwrap();
+    assert_eq!(cfg2, cfg);
+    assert!(
+        vm2.data()
+            .lock()
+            .unwrap()
+            .contains_key("feature_matching.gate")
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+    Ok(())
+}

@@ -99,6 +99,29 @@ pub fn seeded_init(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
     Ok(())
 }
 
+/// Matching temperature `eps = exp(epsilon) + 0.03` at the start of training: 0.1 (the release
+/// starts at 1.03, a nearly uniform kernel whose flows are the target's centroid minus the point).
+pub const TRAINING_INIT_EPSILON: f64 = -2.659_260_036; // ln(0.07)
+
+/// [`seeded_init`], then the start this project trains from: the last layer of every flow head
+/// at zero, so that the refinement and each iteration begin as the identity instead of adding
+/// a random flow of about half a metre, and the sharper matching temperature
+/// [`TRAINING_INIT_EPSILON`]. Measured on one things-like pair (2048 points, 1 iteration,
+/// 40 steps): last-prediction L1 0.32 with the plain init, 0.25 with these two changes, 0.03 with
+/// them and the matched flow gated off (the zero-flow L1 is 0.19).
+pub fn training_init(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
+    seeded_init(varmap, seed)?;
+    let data = varmap.data().lock().unwrap();
+    for (name, var) in data.iter() {
+        if name.contains("flow_regressor.fc.2.") {
+            var.set(&var.as_tensor().zeros_like()?)?;
+        } else if name.ends_with("feature_matching.epsilon") {
+            var.set(&(var.as_tensor().ones_like()? * TRAINING_INIT_EPSILON)?)?;
+        }
+    }
+    Ok(())
+}
+
 fn config_metadata(cfg: &RcpConfig) -> Vec<(String, String)> {
     vec![
         (
@@ -112,6 +135,7 @@ fn config_metadata(cfg: &RcpConfig) -> Vec<(String, String)> {
             cfg.neighbourhood_radius.to_string(),
         ),
         ("auxiliary_step".into(), cfg.auxiliary_step.to_string()),
+        ("gated_matching".into(), cfg.gated_matching.to_string()),
     ]
 }
 
@@ -137,6 +161,7 @@ fn config_from_metadata(md: &HashMap<String, String>) -> Result<RcpConfig, Model
         neighbourhood: parse(md, "neighbourhood", d.neighbourhood)?,
         neighbourhood_radius: parse(md, "neighbourhood_radius", d.neighbourhood_radius)?,
         auxiliary_step: parse(md, "auxiliary_step", d.auxiliary_step)?,
+        gated_matching: parse(md, "gated_matching", d.gated_matching)?,
     })
 }
 

@@ -199,7 +199,7 @@ impl RcpPoseNet {
         let sx = SourceContext::new(&sp, dt)?;
         let f_src = self.feature_extraction.forward(&sp.levels, mode)?;
         let f_tgt = self.feature_extraction.forward(&tp.levels, mode)?;
-        let (_, flow_lr) = self
+        let (_, flow_lr, _) = self
             .feature_matching
             .forward(&sp, &tp, &sx, &f_src, &f_tgt, mode)?;
         let l = &sp.levels;

@@ -53,6 +53,7 @@ fn config_metadata(cfg: &PoseConfig) -> Vec<(String, String)> {
             b.neighbourhood_radius.to_string(),
         ),
         ("auxiliary_step".into(), b.auxiliary_step.to_string()),
+        ("gated_matching".into(), b.gated_matching.to_string()),
         ("residual_scale".into(), cfg.residual_scale.to_string()),
         ("internal_divisor".into(), cfg.internal_divisor.to_string()),
     ]
@@ -82,6 +83,7 @@ fn config_from_metadata(md: &HashMap<String, String>) -> Result<PoseConfig, Pose
             neighbourhood: parse(md, "neighbourhood", b.neighbourhood)?,
             neighbourhood_radius: parse(md, "neighbourhood_radius", b.neighbourhood_radius)?,
             auxiliary_step: parse(md, "auxiliary_step", b.auxiliary_step)?,
+            gated_matching: parse(md, "gated_matching", b.gated_matching)?,
         },
         residual_scale: parse(md, "residual_scale", d.residual_scale)?,
         internal_divisor: parse(md, "internal_divisor", d.internal_divisor)?,

@@ -176,7 +176,7 @@ pub fn evaluate_pair(
 ) -> Result<PairResult, TrainError> {
     let t0 = Instant::now();
     let mode = if opts.batch_stats {
-        Mode::Train
+        Mode::EvalInputStats
     } else {
         Mode::Eval
     };

@@ -45,6 +45,11 @@ pub struct LossConfig {
     pub laplacian_weight: f64,
     /// Neighbours that define the Laplacian coordinates.
     pub laplacian_k: usize,
+    /// Supervised only: weight of the L1 loss on the matched flow alone (before the gate of
+    /// `RcpConfig::gated_matching`), which trains the matching features directly. 0 in
+    /// checkpoints written before this term existed.
+    #[serde(default)]
+    pub matching_weight: f64,
 }
 
 impl LossConfig {
@@ -58,6 +63,7 @@ impl LossConfig {
             chamfer_weight: 1.0,
             laplacian_weight: 0.3,
             laplacian_k: 10,
+            matching_weight: 0.3,
         }
     }
 
@@ -65,6 +71,7 @@ impl LossConfig {
         Self {
             kind: LossKind::SelfSupervised,
             smooth_weight: 1.0,
+            matching_weight: 0.0,
             ..Self::supervised(weight_first, weight_rest)
         }
     }
@@ -285,6 +292,21 @@ pub fn sample_loss(
     Ok(LossValue { total, last_main })
 }
 
+/// `matching_weight` times the L1 (mean over components) of the matched flow against the true
+/// flow; `None` when the term is off or the loss is self-supervised.
+pub fn matching_loss(
+    matched: &Tensor,
+    gt: Option<&Tensor>,
+    cfg: &LossConfig,
+) -> Result<Option<Tensor>, TrainError> {
+    match (cfg.kind, gt) {
+        (LossKind::Supervised, Some(gt)) if cfg.matching_weight > 0.0 => Ok(Some(
+            ((matched - gt)?.abs()?.mean_all()? * cfg.matching_weight)?,
+        )),
+        _ => Ok(None),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -298,6 +320,19 @@ mod tests {
         (0..n * n)
             .map(|i| [(i % n) as f32 * 0.1, (i / n) as f32 * 0.1, 0.0])
             .collect()
+    }
+
+    #[test]
+    fn matching_term_by_hand() {
+        let cfg = LossConfig::supervised(0.7, 0.4);
+        let gt = tensor(&[[1.0, 0.0, 0.0]; 4]);
+        let matched = tensor(&[[0.0, 0.0, 0.0]; 4]);
+        let v = matching_loss(&matched, Some(&gt), &cfg).unwrap().unwrap();
+        // L1 over components 1/3, times the weight
+        let expected = cfg.matching_weight / 3.0;
+        assert!((v.to_scalar::<f32>().unwrap() as f64 - expected).abs() < 1e-6);
+        let ss = LossConfig::self_supervised(0.7, 0.4);
+        assert!(matching_loss(&matched, Some(&gt), &ss).unwrap().is_none());
     }
 
     #[test]

@@ -22,7 +22,7 @@ use crate::data::{
     Augmentation, DataConfig, DataSource, Pair, SimKind, TRAINING_VALIDATION_OFFSET, draw_pair,
     held_out_seed, training_seed,
 };
-use crate::loss::{LossConfig, SampleGeometry, sample_loss};
+use crate::loss::{LossConfig, SampleGeometry, matching_loss, sample_loss};
 use crate::metrics::{FlowMetrics, MetricsMean, flow_metrics};
 use crate::optim::{AdamW, AdamWConfig};
 use crate::schedule::StepDecay;
@@ -55,6 +55,20 @@ pub struct TrainConfig {
     pub clip_grad_norm: Option<f64>,
     /// Weights the run started from (`None`: seeded random initialisation).
     pub init_weights: Option<PathBuf>,
+    /// Start like the released code (ungated matching, `seeded_init`) instead of the gated
+    /// matching and `training_init` (see `rcp_model::training_init`). True for checkpoints
+    /// written before the choice existed.
+    #[serde(default = "released_start_default")]
+    pub released_start: bool,
+    /// Batch norms at inference normalise with each cloud's own statistics (what training with
+    /// one pair per step sees, `Mode::EvalInputStats`): used by validation and written into the
+    /// weights' metadata for the estimator and rcp-eval.
+    #[serde(default)]
+    pub norm_from_input: bool,
+}
+
+fn released_start_default() -> bool {
+    true
 }
 
 /// Progress kept in `state.json`.
@@ -161,12 +175,19 @@ impl Trainer {
             Some(path) => rcp_model::load_scene_flow(path, DType::F32).map_err(model_err)?,
             None => {
                 let varmap = VarMap::new();
-                let model_cfg = RcpConfig::default();
+                let model_cfg = RcpConfig {
+                    gated_matching: !cfg.released_start,
+                    ..RcpConfig::default()
+                };
                 let net = SceneFlowNet::new(
                     VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu),
                     &model_cfg,
                 )?;
-                rcp_model::seeded_init(&varmap, cfg.seed)?;
+                if cfg.released_start {
+                    rcp_model::seeded_init(&varmap, cfg.seed)?;
+                } else {
+                    rcp_model::training_init(&varmap, cfg.seed)?;
+                }
                 (net, varmap, model_cfg)
             }
         };
@@ -286,12 +307,16 @@ impl Trainer {
         let geo = SampleGeometry::new(&pair.src, &pair.tgt, &self.cfg.loss)?;
         let t1 = Instant::now();
         timing.data += (t1 - t0).as_secs_f64();
-        let preds = self
-            .net
-            .forward(&src, &tgt, self.cfg.iterations, Mode::Train)?;
+        let (preds, matched) =
+            self.net
+                .forward_with_matching(&src, &tgt, self.cfg.iterations, Mode::Train)?;
         let value = sample_loss(&preds, &src, Some(&gt), &geo, &self.cfg.loss)?;
-        let scaled = (&value.total / self.cfg.batch as f64)?;
-        let loss = value.total.to_scalar::<f32>()? as f64;
+        let total = match matching_loss(&matched, Some(&gt), &self.cfg.loss)? {
+            Some(m) => (&value.total + m)?,
+            None => value.total.clone(),
+        };
+        let scaled = (&total / self.cfg.batch as f64)?;
+        let loss = total.to_scalar::<f32>()? as f64;
         if !loss.is_finite() {
             return Err(TrainError::NonFinite(format!(
                 "loss {loss} on the pair with seed {seed}"
@@ -378,15 +403,24 @@ impl Trainer {
         })
     }
 
+    /// How validation (and the shipped estimator) normalises.
+    fn inference_mode(&self) -> Mode {
+        if self.cfg.norm_from_input {
+            Mode::EvalInputStats
+        } else {
+            Mode::Eval
+        }
+    }
+
     /// Mean metrics on the fixed validation set, per kind, at `val_iterations`.
     pub fn validate(&self) -> Result<Vec<(SimKind, FlowMetrics)>, TrainError> {
         let mut by_kind: Vec<(SimKind, MetricsMean)> = Vec::new();
         for (kind, pair) in &self.val {
             let src = points_tensor(&pair.src)?;
             let tgt = points_tensor(&pair.tgt)?;
-            let preds = self
-                .net
-                .forward(&src, &tgt, self.cfg.val_iterations, Mode::Eval)?;
+            let preds =
+                self.net
+                    .forward(&src, &tgt, self.cfg.val_iterations, self.inference_mode())?;
             let last = preds
                 .last()
                 .expect("the network returns at least one prediction");
@@ -493,6 +527,10 @@ impl Trainer {
     pub fn export_weights(&self, path: &Path, note: &str) -> Result<(), TrainError> {
         let extra: HashMap<String, String> = [
             ("training_step".to_string(), self.step.to_string()),
+            (
+                rcp_model::weights::NORM_FROM_INPUT_KEY.to_string(),
+                self.cfg.norm_from_input.to_string(),
+            ),
             ("training_points".to_string(), self.cfg.points.to_string()),
             (
                 "training_iterations".to_string(),
@@ -519,6 +557,10 @@ impl Trainer {
         fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
         let extra: HashMap<String, String> = [
             ("training_step".to_string(), self.step.to_string()),
+            (
+                rcp_model::weights::NORM_FROM_INPUT_KEY.to_string(),
+                self.cfg.norm_from_input.to_string(),
+            ),
             ("training_points".to_string(), self.cfg.points.to_string()),
             (
                 "training_iterations".to_string(),
@@ -770,6 +812,8 @@ mod tests {
             val_iterations: 1,
             clip_grad_norm: Some(10.0),
             init_weights: None,
+            released_start: false,
+            norm_from_input: false,
         }
     }
 

@@ -50,7 +50,8 @@ struct Args {
     icp_max_distance: Option<f32>,
     #[arg(long)]
     json: Option<PathBuf>,
-    /// Diagnostic: batch norms use each cloud's own statistics instead of the running ones.
+    /// Batch norms use each cloud's own statistics instead of the running ones (the default
+    /// when the weights' metadata says `norm_from_input=true`).
     #[arg(long)]
     bn_batch_stats: bool,
     /// One PNG per pair (bird's-eye and front view, and the error).
@@ -94,15 +95,21 @@ fn main() -> anyhow::Result<()> {
         );
     }
     let weights = a.weights.clone().unwrap_or_else(default_weights);
-    let (net, _varmap, _cfg) = rcp_model::load_scene_flow(&weights, DType::F32)
+    let bytes =
+        std::fs::read(&weights).with_context(|| format!("reading {}", weights.display()))?;
+    let (net, _varmap, _cfg) = rcp_model::load_scene_flow_bytes(&bytes, DType::F32)
         .with_context(|| format!("loading weights {}", weights.display()))?;
+    let from_input = rcp_model::weights::check_weights(&bytes)?
+        .metadata
+        .get(rcp_model::weights::NORM_FROM_INPUT_KEY)
+        .is_some_and(|v| v == "true");
     let mut icp = IcpParams::default();
     if let Some(d) = a.icp_max_distance {
         icp.max_correspondence_distance = d;
     }
     let opts = EvalOptions {
         iterations: a.iters,
-        batch_stats: a.bn_batch_stats,
+        batch_stats: a.bn_batch_stats || from_input,
         points: a.points,
         icp,
         pictures: a.pictures.clone(),

@@ -84,6 +84,17 @@ struct Args {
     /// Start from these weights instead of a seeded random initialisation.
     #[arg(long)]
     init_weights: Option<PathBuf>,
+    /// Start from the released code's initialisation and ungated matching instead of this
+    /// project's training start (zeroed flow-head outputs, sharper matching, gated matching).
+    #[arg(long)]
+    released_start: bool,
+    /// Batch norms at inference use each cloud's own statistics (validation and the exported
+    /// weights' metadata) instead of the running estimates.
+    #[arg(long)]
+    norm_from_input: bool,
+    /// Weight of the L1 loss on the matched flow alone (supervised loss only).
+    #[arg(long)]
+    matching_weight: Option<f64>,
     /// Do not train: write the run's latest checkpoint weights to this file (the shipped
     /// format) and exit.
     #[arg(long)]
@@ -109,10 +120,13 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
         every: a.lr_decay_every.unwrap_or(p.lr.every),
         warmup: a.warmup.unwrap_or(p.lr.warmup),
     };
-    let loss = match a.loss {
+    let mut loss = match a.loss {
         LossKind::Supervised => LossConfig::supervised(p.weight_first, p.weight_rest),
         LossKind::SelfSupervised => LossConfig::self_supervised(p.weight_first, p.weight_rest),
     };
+    if let Some(w) = a.matching_weight {
+        loss.matching_weight = w;
+    }
     let data = match &a.data {
         Some(root) => DataConfig::Folder { root: root.clone() },
         None => DataConfig::Sim {
@@ -139,6 +153,8 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
         val_iterations: a.val_iterations.unwrap_or(iterations.max(1)),
         clip_grad_norm: (a.clip_grad_norm > 0.0).then_some(a.clip_grad_norm),
         init_weights: a.init_weights.clone(),
+        released_start: a.released_start,
+        norm_from_input: a.norm_from_input,
     })
 }
 
