@@ -189,6 +189,93 @@ pub fn format_table(r: &EvalReport) -> String {
     out
 }
 
+/// Which simulated split `--sim` draws from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SimSplit {
+    Train,
+    Val,
+}
+
+/// The command line of pose evaluation, shared by `rcp-eval-pose` and `rcp-eval pose` so the
+/// two stay identical.
+#[derive(clap::Args, Debug, Clone)]
+pub struct EvalPoseArgs {
+    /// Folder of pair folders (src.npy, tgt.npy, transform.npy)
+    pub pairs: Option<PathBuf>,
+    /// Simulated pairs instead of a folder
+    #[arg(long, value_enum)]
+    pub sim: Option<SimSplit>,
+    #[arg(long, default_value_t = 50)]
+    pub count: usize,
+    /// First seed of the simulated pairs
+    #[arg(long, default_value_t = 1_000_000)]
+    pub seed: u64,
+    #[arg(long, default_value = "weights/rcp-pose.safetensors")]
+    pub weights: PathBuf,
+    /// Iterations after the initial pose (paper: 7)
+    #[arg(long, visible_alias = "iters", default_value_t = 7)]
+    pub iterations: usize,
+    /// Write the full report (per pair too) as JSON here
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Draw one PNG per pair into this folder
+    #[arg(long)]
+    pub pictures: Option<PathBuf>,
+    /// Also save the simulated pairs as pair folders here (reusable by other tools)
+    #[arg(long)]
+    pub save_pairs: Option<PathBuf>,
+}
+
+/// Runs a whole evaluation from the command line: loads the weights and the pairs, prints the
+/// Markdown table and writes the JSON report and pictures when asked.
+pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
+    use anyhow::{Context, bail};
+    let source = match (&args.pairs, args.sim) {
+        (Some(dir), None) => PairSource::Folders(dir.clone()),
+        (None, Some(s)) => PairSource::Sim {
+            split: match s {
+                SimSplit::Train => ShapeSplit::Train,
+                SimSplit::Val => ShapeSplit::Validation,
+            },
+            count: args.count,
+            seed: args.seed,
+        },
+        _ => bail!("give either a pairs folder or --sim train|val (not both)"),
+    };
+    if args.iterations > rcp_model::MAX_ITERATIONS {
+        bail!(
+            "--iterations {} exceeds {}",
+            args.iterations,
+            rcp_model::MAX_ITERATIONS
+        );
+    }
+    let est = RcpPoseEstimator::from_safetensors(&args.weights)
+        .with_context(|| format!("loading {}", args.weights.display()))?;
+    let pairs = load_pairs(&source)?;
+    if let Some(dir) = &args.save_pairs {
+        for (name, p) in &pairs {
+            rcp_io::write_pose_pair(&dir.join(name), p)
+                .with_context(|| format!("saving pair {name}"))?;
+        }
+    }
+    let bar = indicatif::ProgressBar::new(pairs.len() as u64);
+    let report = evaluate(
+        &est,
+        &args.weights.display().to_string(),
+        &pairs,
+        args.iterations,
+        args.pictures.as_deref(),
+        |i| bar.set_position(i as u64),
+    )?;
+    bar.finish_and_clear();
+    print!("{}", format_table(&report));
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(report)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,16 +1,19 @@
 //! rcp-eval: scene-flow metrics of the trained network next to zero-flow, nearest-neighbour and
-//! rigid-ICP baselines on the same pairs.
+//! rigid-ICP baselines on the same pairs; `rcp-eval pose` does the same for registration
+//! (delegating to `rcp_pose::eval`, the flags and output of `rcp-eval-pose`).
 //!
 //! rcp-eval --sim things --count 20 --seed 0 --iters 7 --json out.json
 //! rcp-eval --data /path/to/FlyingThings3D_subset_processed/val --iters 7 --pictures pics/
+//! rcp-eval pose --sim val --count 50 --iterations 7 --json pose.json --pictures pics/
 
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use candle_core::DType;
-use clap::Parser;
+use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use rcp_geom::IcpParams;
+use rcp_pose::eval::EvalPoseArgs;
 use rcp_train::data::SimKind;
 use rcp_train::eval::{
     EvalOptions, EvalSource, default_weights, ensure_dir, evaluate_pair, summarize, table,
@@ -19,11 +22,32 @@ use rcp_train::eval::{
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// Scene flow is the command without a subcommand (the historical command lines stay valid);
+/// flow flags given together with a subcommand are rejected rather than ignored.
 #[derive(Parser, Debug)]
 #[command(
     version,
-    about = "Evaluate RCP scene flow against baselines (EPE3D, Acc3DS/R, Outliers3D)"
+    about = "Evaluate RCP scene flow against baselines (EPE3D, Acc3DS/R, Outliers3D); \
+             `rcp-eval pose` evaluates registration against ICP",
+    args_conflicts_with_subcommands = true,
+    disable_help_subcommand = true
 )]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    flow: Args,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Registration: MAE(R), MAE(t), Error(R), Error(t) of the pose network and of rigid ICP
+    /// from identity (same flags as rcp-eval-pose).
+    Pose(EvalPoseArgs),
+}
+
+/// Scene-flow evaluation flags.
+#[derive(clap::Args, Debug)]
 struct Args {
     /// Folder of HPLFlowNet samples (subfolders with pc1.npy, pc2.npy).
     #[arg(long, conflicts_with = "sim")]
@@ -63,7 +87,17 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
-    let a = Args::parse();
+    let cli = Cli::parse();
+    match cli.command {
+        Some(Command::Pose(p)) => {
+            rcp_pose::eval::run_cli(&p)?;
+            Ok(())
+        }
+        None => eval_flow(cli.flow),
+    }
+}
+
+fn eval_flow(a: Args) -> anyhow::Result<()> {
     let source = match (&a.data, a.sim) {
         (Some(root), None) => {
             let mut dirs = rcp_io::list_sample_dirs(root)
