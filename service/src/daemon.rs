@@ -40,6 +40,11 @@ pub struct DaemonConfig {
     pub estimator_options: EstimatorOptions,
     pub max_points: u32,
     pub workers: usize,
+    /// Threads of each worker's own rayon pool, inside which it runs the estimator; `None`:
+    /// no pool of its own, the estimator runs on rayon's global pool, shared by all workers
+    /// (the behaviour before the flag existed). See [`set_candle_thread_env`] for the part of
+    /// candle that a per-thread pool cannot reach.
+    pub worker_threads: Option<usize>,
     pub queue_capacity: usize,
     pub max_clients: usize,
     pub max_in_flight_per_client: usize,
@@ -47,6 +52,38 @@ pub struct DaemonConfig {
     pub spin: Duration,
     /// How often dead clients' resources are reclaimed.
     pub cleanup_interval: Duration,
+}
+
+/// Most threads a worker's rayon pool may have (`--worker-threads`).
+pub const MAX_WORKER_THREADS: usize = 64;
+
+/// Makes candle's process-wide thread settings agree with `--worker-threads`.
+///
+/// A rayon pool per worker governs everything that runs on the *current* pool: rayon
+/// `par_iter`/`join` in the model and in ICP, and the tasks gemm (candle's matmul) spreads its
+/// work over. Two things in candle-core 0.11 are process-wide instead and can only be set
+/// through the environment:
+/// - how many pieces gemm cuts a matmul into: `utils::get_num_threads()`, which reads
+///   `RAYON_NUM_THREADS` (else the physical core count) on every matmul; at 1 gemm runs
+///   unsplit (`Parallelism::None`), at more than the pool's threads the pieces queue up;
+/// - candle's own elementwise pool (unary/binary ops on 64 Ki elements or more), one for the
+///   whole process, sized once at its first use from `CANDLE_NUM_THREADS` (else
+///   `RAYON_NUM_THREADS`), its callers serialised by a lock. At 1 it has no helper threads and
+///   every worker runs its elementwise ops on its own thread; at T > 1 it has T - 1 helpers,
+///   shared: one worker's elementwise op at a time gets them.
+///
+/// This sets both variables to `threads`.
+///
+/// # Safety
+/// Changes the process environment: call it before any other thread exists (first thing in
+/// `main`), as [`std::env::set_var`] requires.
+pub unsafe fn set_candle_thread_env(threads: usize) {
+    let value = threads.to_string();
+    // SAFETY: the caller guarantees no other thread runs yet.
+    unsafe {
+        std::env::set_var("RAYON_NUM_THREADS", &value);
+        std::env::set_var("CANDLE_NUM_THREADS", &value);
+    }
 }
 
 /// Why the daemon could not start or had to stop.
@@ -182,7 +219,13 @@ pub fn run(
     };
 
     let estimator = estimator::build(config.estimator, &config.estimator_options)?;
-    let (warmed, warm_time) = estimator::timed(|| estimator.warm_up());
+    let pools = worker_pools(config)?;
+    // Warm up on a worker's pool when there are any, so rayon's global pool (unused then)
+    // never starts its threads.
+    let (warmed, warm_time) = estimator::timed(|| match pools.first() {
+        Some(pool) => pool.install(|| estimator.warm_up()),
+        None => estimator.warm_up(),
+    });
     warmed.map_err(|e| DaemonError::Estimator(estimator::BuildError::WarmUp(e)))?;
 
     let info = ServiceInfo {
@@ -206,14 +249,16 @@ pub fn run(
 
     let queue = Arc::new(FairQueue::<Job>::new(config.queue_capacity));
     let mut workers: Vec<JoinHandle<()>> = Vec::with_capacity(config.workers);
+    let mut pools = pools.into_iter();
     for index in 0..config.workers {
         let notifier = make_notifier()?;
         let jobs = Arc::clone(&queue);
         let shared = Arc::clone(&shared);
+        let pool = pools.next();
         workers.push(
             std::thread::Builder::new()
                 .name(format!("rcpd-worker-{index}"))
-                .spawn(move || worker(&jobs, &shared, &notifier))
+                .spawn(move || worker(&jobs, &shared, &notifier, pool.as_ref()))
                 .map_err(|e| DaemonError::Setting(format!("cannot spawn worker: {e}")))?,
         );
     }
@@ -253,6 +298,27 @@ pub fn run(
     result
 }
 
+/// One rayon pool of `worker_threads` threads per worker (none without the setting). Threads
+/// are named `rcpd-wI-pool-J` (worker I, thread J) so `top -H` shows whose they are.
+fn worker_pools(config: &DaemonConfig) -> Result<Vec<rayon::ThreadPool>, DaemonError> {
+    let Some(threads) = config.worker_threads else {
+        return Ok(Vec::new());
+    };
+    (0..config.workers)
+        .map(|index| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(move |j| format!("rcpd-w{index}-pool-{j}"))
+                .build()
+                .map_err(|e| {
+                    DaemonError::Setting(format!(
+                        "cannot start the {threads}-thread pool of worker {index}: {e}"
+                    ))
+                })
+        })
+        .collect()
+}
+
 fn validate(config: &DaemonConfig) -> Result<(), DaemonError> {
     let bad = |msg: String| Err(DaemonError::Setting(msg));
     if config.max_points == 0 || config.max_points > rcp_proto::HARD_MAX_POINTS {
@@ -266,6 +332,13 @@ fn validate(config: &DaemonConfig) -> Result<(), DaemonError> {
         return bad(format!(
             "--workers {} is out of range 1..=64",
             config.workers
+        ));
+    }
+    if let Some(threads) = config.worker_threads
+        && !(1..=MAX_WORKER_THREADS).contains(&threads)
+    {
+        return bad(format!(
+            "--worker-threads {threads} is out of range 1..={MAX_WORKER_THREADS}"
         ));
     }
     if !(1..=4096).contains(&config.queue_capacity) {
@@ -460,16 +533,23 @@ fn stats(shared: &Shared, service: &layout::RcpService, queue: &FairQueue<Job>) 
     }
 }
 
-fn worker(jobs: &FairQueue<Job>, shared: &Shared, notifier: &Notifier<Ipc>) {
+fn worker(
+    jobs: &FairQueue<Job>,
+    shared: &Shared,
+    notifier: &Notifier<Ipc>,
+    pool: Option<&rayon::ThreadPool>,
+) {
     while let Some(job) = jobs.pop() {
         shared.counters.busy_workers.fetch_add(1, Ordering::Relaxed);
-        serve(job, shared, notifier);
+        serve(job, shared, notifier, pool);
         shared.counters.busy_workers.fetch_sub(1, Ordering::Relaxed);
     }
 }
 
-/// Runs the estimator on one flow/pose request and sends the answer.
-fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>) {
+/// Runs the estimator on one flow/pose request and sends the answer. With a `pool` the
+/// estimator call runs on it (the worker thread waits), so its rayon work uses that pool's
+/// threads only.
+fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: Option<&rayon::ThreadPool>) {
     let Job {
         request,
         shape,
@@ -511,12 +591,15 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>) {
     // Flow is written by the estimator straight into the response; zero it first so the
     // estimator gets an ordinary `&mut [[f32; 3]]` (a memset, far cheaper than a copy).
     let mut loan = loan.write_from_fn(|_| 0.0f32);
+    let estimator = &*shared.estimator;
     let result = match shape.task {
         Task::Flow => {
             let (out, _) = loan.payload_mut().as_chunks_mut::<3>();
-            shared.estimator.flow(source, target, shape.iterations, out)
+            on_pool(pool, || {
+                estimator.flow(source, target, shape.iterations, out)
+            })
         }
-        _ => shared.estimator.pose(source, target, shape.iterations),
+        _ => on_pool(pool, || estimator.pose(source, target, shape.iterations)),
     };
     let estimate = match result {
         Ok(e) => e,
@@ -600,6 +683,14 @@ fn send_header_only(
             layout::notify_client(notifier, request.user_header().reply_token);
         }
         Err(e) => warn!(error = %e, "cannot answer request"),
+    }
+}
+
+/// Runs `f` on `pool` when there is one, else on the calling thread.
+fn on_pool<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Send) -> R {
+    match pool {
+        Some(pool) => pool.install(f),
+        None => f(),
     }
 }
 

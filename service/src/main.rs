@@ -46,6 +46,16 @@ struct Args {
     /// Worker threads running the estimator.
     #[arg(long, default_value_t = 2)]
     workers: usize,
+    /// Threads per worker: each worker runs the estimator inside its own rayon pool of T
+    /// threads, and rcpd sets RAYON_NUM_THREADS and CANDLE_NUM_THREADS to T, because candle 0.11
+    /// reads those process-wide for the number of pieces a matmul is cut into and for its one
+    /// shared elementwise pool (workers take turns on it when T > 1). Unset: no pool per
+    /// worker, every worker uses rayon's global pool (the environment's RAYON_NUM_THREADS, else
+    /// the core count), as before this flag; the default stays so until the workers x threads
+    /// table in BENCHMARKS.md is measured on a quiet machine.
+    #[arg(long, value_name = "T",
+          value_parser = clap::value_parser!(u16).range(1..=daemon::MAX_WORKER_THREADS as i64))]
+    worker_threads: Option<u16>,
     /// Flow/pose requests that may wait for a worker; beyond it requests get `overloaded`.
     #[arg(long, default_value_t = 8)]
     queue: usize,
@@ -78,7 +88,22 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    let previous_env = args.worker_threads.map(|threads| {
+        let before = ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"].map(|k| (k, std::env::var(k)));
+        // SAFETY: nothing has started a thread yet (clap parsing does not).
+        unsafe { daemon::set_candle_thread_env(usize::from(threads)) };
+        before
+    });
     init_logging(args.log, &args.log_level);
+    if let (Some(threads), Some(before)) = (args.worker_threads, previous_env) {
+        for (name, value) in before {
+            if let Ok(value) = value
+                && value != threads.to_string()
+            {
+                tracing::warn!("{name}={value} from the environment replaced by --worker-threads");
+            }
+        }
+    }
     // iceoryx2 warns "No config file was loaded" in every process (its defaults are what rcpd
     // wants); keep its console logger to errors unless the operator sets IOX2_LOG_LEVEL.
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
@@ -107,19 +132,26 @@ fn main() -> ExitCode {
         },
         max_points: args.max_points,
         workers: args.workers,
+        worker_threads: args.worker_threads.map(usize::from),
         queue_capacity: args.queue,
         max_clients: args.max_clients,
         max_in_flight_per_client: args.max_in_flight,
         spin: Duration::from_micros(args.spin_us),
         cleanup_interval: Duration::from_secs_f64(args.cleanup_interval_s.max(0.01)),
     };
+    // The wire's ServiceInfo has no field for it, so only the ready line shows it.
+    let worker_threads = config
+        .worker_threads
+        .map_or_else(|| "global-pool".to_string(), |t| t.to_string());
     let result = daemon::run(&config, stop, |info| {
         tracing::info!(
-            "ready service={} estimator={} points<={} workers={} queue={} max_clients={} spin_us={}",
+            "ready service={} estimator={} points<={} workers={} worker_threads={} queue={} \
+             max_clients={} spin_us={}",
             config.service,
             rcp_proto::read_fixed_str(&info.estimator),
             info.max_points,
             info.workers,
+            worker_threads,
             info.queue_capacity,
             info.max_clients,
             info.spin_us
