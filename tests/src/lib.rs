@@ -74,10 +74,13 @@ impl Daemon {
         let sink = Arc::clone(&log);
         std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                if line.contains("ready service=") {
+                // Stored before the signal, so a test that reads the log after `start` sees
+                // the ready line.
+                let ready = line.contains("ready service=");
+                sink.lock().unwrap().push(line);
+                if ready {
                     let _ = ready_tx.send(());
                 }
-                sink.lock().unwrap().push(line);
             }
         });
         let daemon = Daemon {
