@@ -2,7 +2,10 @@
 //! PointNet++ set_conv. All tensors are channels-last: `[points, channels]`.
 
 use crate::Mode;
-use crate::fused::{BiasAdd, BnAct, GatherSub, GatherSubRelu, InverseIndex, column_stats};
+use crate::fused::{
+    BiasAdd, BnAct, GatherSub, GatherSubRelu, InverseIndex, StatsLayer, column_stats,
+    set_conv_input_stats,
+};
 use crate::ops::{gather_max, group_max};
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
@@ -89,11 +92,14 @@ impl BatchNorm {
         })
     }
 
-    /// The affine map `y = x * scale + shift` this layer applies in Mode::Eval.
+    /// The affine map `y = x * scale + shift` this layer applies in Mode::Eval (constants: the
+    /// running estimates are variables, which would otherwise put the inference path on the
+    /// autograd graph).
     pub fn eval_scale_shift(&self) -> Result<(Tensor, Tensor)> {
-        let scale =
-            (self.weight.detach() * (self.running_var.as_tensor() + BN_EPS)?.sqrt()?.recip()?)?;
-        let shift = (self.bias.detach() - (self.running_mean.as_tensor() * &scale)?)?;
+        let running_var = self.running_var.as_tensor().detach();
+        let running_mean = self.running_mean.as_tensor().detach();
+        let scale = (self.weight.detach() * (running_var + BN_EPS)?.sqrt()?.recip()?)?;
+        let shift = (self.bias.detach() - (running_mean * &scale)?)?;
         Ok((scale, shift))
     }
 
@@ -247,14 +253,19 @@ impl SetConv {
         group: &Group,
         mode: Mode,
     ) -> Result<Tensor> {
-        if mode == Mode::Eval && self.act {
-            return self.forward_eval(xyz, feats, centres, group);
+        match mode {
+            Mode::Eval if self.act => self.forward_eval(xyz, feats, centres, group),
+            Mode::EvalInputStats if self.act => {
+                self.forward_input_stats(xyz, feats, centres, group)
+            }
+            // Without activation there is no batch norm: the generic path is already
+            // gather + max fused and the same in every mode.
+            _ => self.forward_generic(xyz, feats, centres, group, mode),
         }
-        self.forward_generic(xyz, feats, centres, group, mode)
     }
 
-    /// The differentiable path (used for training; in Mode::Eval the reference of the
-    /// inference path).
+    /// The differentiable path (used for training; in Mode::Eval and Mode::EvalInputStats the
+    /// reference of the inference paths).
     pub fn forward_generic(
         &self,
         xyz: &Tensor,
@@ -357,6 +368,47 @@ impl SetConv {
         }
     }
 
+    /// Inference path of Mode::EvalInputStats (no gradient): the batch statistics need a whole
+    /// layer before it can be normalised, so nothing folds into the weights as in Mode::Eval;
+    /// instead [`set_conv_input_stats`] gathers the first layer twice (statistics, then the
+    /// normalised rows), writes only the middle layers in full and reduces the last layer chunk
+    /// by chunk to its statistics and per-centre extremes. The first layer is applied per point
+    /// as in [`Self::forward_generic`].
+    fn forward_input_stats(
+        &self,
+        xyz: &Tensor,
+        feats: &Tensor,
+        centres: &Tensor,
+        group: &Group,
+    ) -> Result<Tensor> {
+        let w1 = self.convs[0].weight().detach();
+        let per_point = Tensor::cat(&[xyz.detach(), feats.detach()], 1)?.matmul(&w1.t()?)?;
+        let correction = centres.detach().matmul(&w1.narrow(1, 0, 3)?.t()?)?;
+        let detached: Vec<(Tensor, Tensor, Tensor)> = self
+            .convs
+            .iter()
+            .zip(&self.bns)
+            .map(|(conv, bn)| (conv.weight().detach(), bn.weight.detach(), bn.bias.detach()))
+            .collect();
+        let rest: Vec<StatsLayer> = detached[1..]
+            .iter()
+            .map(|(weight, gamma, beta)| StatsLayer {
+                weight,
+                gamma,
+                beta,
+            })
+            .collect();
+        set_conv_input_stats(
+            &per_point,
+            &correction,
+            &group.idx,
+            group.k,
+            (&detached[0].1, &detached[0].2),
+            &rest,
+            BN_EPS,
+        )
+    }
+
     /// Floating-point operations of the linear layers of one forward (n points, m centres, k).
     pub fn flops(&self, n: usize, m: usize, k: usize) -> u64 {
         let mut f = self.convs[0].flops(n) + 2 * m as u64 * 3 * self.convs[0].out_dim() as u64;
@@ -442,17 +494,27 @@ mod tests {
     use super::*;
     use candle_nn::VarMap;
     use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
 
-    #[test]
-    fn set_conv_inference_path_equals_the_differentiable_one() -> Result<()> {
+    /// A set_conv with random weights and non-trivial batch-norm parameters and running
+    /// statistics: weights of both signs (negative scales) and one exact zero per batch norm.
+    fn random_set_conv(
+        dtype: DType,
+        in_features: usize,
+        mlp: &[usize],
+        act: bool,
+        r: &mut ChaCha8Rng,
+    ) -> Result<SetConv> {
         let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-        let conv = SetConv::new(vb.pp("sc"), 5, &[16, 24, 8], true)?;
-        let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        // non-trivial batch-norm parameters and running statistics (negative scales included)
-        for (name, var) in vm.data().lock().unwrap().iter() {
+        let vb = VarBuilder::from_varmap(&vm, dtype, &Device::Cpu);
+        let conv = SetConv::new(vb.pp("sc"), in_features, mlp, act)?;
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        for name in names {
+            let var = &data[name];
             let n = var.elem_count();
-            let vals: Vec<f32> = (0..n)
+            let mut vals: Vec<f64> = (0..n)
                 .map(|_| {
                     if name.ends_with("running_var") {
                         r.random_range(0.2..2.0)
@@ -461,37 +523,154 @@ mod tests {
                     }
                 })
                 .collect();
-            var.set(&Tensor::from_vec(vals, var.shape(), &Device::Cpu)?)?;
+            if name.contains("mlp_bns") && name.ends_with(".weight") {
+                vals[n / 2] = 0.0;
+            }
+            var.set(&Tensor::from_vec(vals, var.shape(), &Device::Cpu)?.to_dtype(dtype)?)?;
         }
-        let pts: Vec<[f32; 3]> = (0..300)
+        Ok(conv)
+    }
+
+    /// A cloud of `n` points around `offset` with `c` random features, every `stride`-th point
+    /// as a centre, and its `k` nearest neighbours.
+    struct Case {
+        xyz: Tensor,
+        feats: Tensor,
+        centres: Tensor,
+        group: Group,
+    }
+
+    fn random_case(
+        dtype: DType,
+        n: usize,
+        c: usize,
+        stride: usize,
+        k: usize,
+        offset: f32,
+        r: &mut ChaCha8Rng,
+    ) -> Result<Case> {
+        let pts: Vec<[f32; 3]> = (0..n)
             .map(|_| {
                 [
+                    offset + r.random_range(-1.0..1.0),
                     r.random_range(-1.0..1.0),
-                    r.random_range(-1.0..1.0),
-                    r.random_range(-1.0..1.0),
+                    offset + r.random_range(-1.0..1.0),
                 ]
             })
             .collect();
-        let centres: Vec<[f32; 3]> = pts.iter().step_by(3).copied().collect();
-        let (idx, _) = crate::neighbors::knn(&pts, &centres, 12);
-        let g = Group::new(idx, 12, pts.len())?;
-        let feats = Tensor::from_vec(
-            (0..300 * 5)
-                .map(|_| r.random_range(-1f32..1.0))
-                .collect::<Vec<_>>(),
-            (300, 5),
-            &Device::Cpu,
-        )?;
-        let xyz = points_tensor(&pts, DType::F32)?;
-        let c = points_tensor(&centres, DType::F32)?;
-        let fast = conv.forward(&xyz, &feats, &c, &g, Mode::Eval)?;
-        let reference = conv.forward_generic(&xyz, &feats, &c, &g, Mode::Eval)?;
-        let d = (fast - reference)?
-            .abs()?
-            .flatten_all()?
-            .max(0)?
-            .to_scalar::<f32>()?;
+        let centres: Vec<[f32; 3]> = pts.iter().step_by(stride).copied().collect();
+        let (idx, _) = crate::neighbors::knn(&pts, &centres, k);
+        let feats: Vec<f32> = (0..n * c).map(|_| r.random_range(-1f32..1.0)).collect();
+        Ok(Case {
+            xyz: points_tensor(&pts, dtype)?,
+            feats: Tensor::from_vec(feats, (n, c), &Device::Cpu)?.to_dtype(dtype)?,
+            centres: points_tensor(&centres, dtype)?,
+            group: Group::new(idx, k, n)?,
+        })
+    }
+
+    /// Largest absolute difference and largest magnitude of the reference.
+    fn diff_and_scale(a: &Tensor, reference: &Tensor) -> Result<(f64, f64)> {
+        let max = |t: Tensor| -> Result<f64> {
+            t.abs()?
+                .flatten_all()?
+                .max(0)?
+                .to_dtype(DType::F64)?
+                .to_scalar::<f64>()
+        };
+        Ok((max((a - reference)?)?, max(reference.clone())?))
+    }
+
+    #[test]
+    fn set_conv_inference_path_equals_the_differentiable_one() -> Result<()> {
+        let mut r = ChaCha8Rng::seed_from_u64(1);
+        let conv = random_set_conv(DType::F32, 5, &[16, 24, 8], true, &mut r)?;
+        let c = random_case(DType::F32, 300, 5, 3, 12, 0.0, &mut r)?;
+        let fast = conv.forward(&c.xyz, &c.feats, &c.centres, &c.group, Mode::Eval)?;
+        let reference = conv.forward_generic(&c.xyz, &c.feats, &c.centres, &c.group, Mode::Eval)?;
+        let (d, _) = diff_and_scale(&fast, &reference)?;
         assert!(d < 1e-5, "inference path differs by {d}");
+        Ok(())
+    }
+
+    /// (grouped features, MLP widths, with activation, points, centre stride, k, offset of the
+    /// cloud): the shapes of the network's set_convs in small, and the edge cases.
+    type InputStatsCase = (usize, &'static [usize], bool, usize, usize, usize, f32);
+
+    const INPUT_STATS_CASES: &[InputStatsCase] = &[
+        (5, &[16, 24, 8], true, 300, 3, 12, 0.0),
+        // feature extraction's first level: the features are the coordinates, far from 0
+        (3, &[32, 32, 32], true, 512, 2, 32, 25.0),
+        (64, &[128, 128, 128], true, 256, 4, 32, 0.0),
+        // flow head: two layers, a graph convolution (every point a centre)
+        (128, &[128, 128], true, 200, 1, 32, 0.0),
+        (32, &[16, 16, 16], true, 150, 1, 8, 3.0),
+        (7, &[20], true, 120, 2, 5, 0.0),
+        (4, &[9, 6], true, 64, 1, 1, 0.0),
+        // a single centre
+        (6, &[10, 12, 5], true, 40, 40, 40, 0.0),
+        // GRU gates and the hidden state's last set_conv: no batch norm, no activation
+        (339, &[128], false, 100, 1, 4, 0.0),
+        (128, &[128], false, 90, 1, 8, 0.0),
+    ];
+
+    fn check_input_stats_path(dtype: DType, tolerance: f64) -> Result<()> {
+        let mut r = ChaCha8Rng::seed_from_u64(7);
+        for &(cin, mlp, act, n, stride, k, offset) in INPUT_STATS_CASES {
+            let conv = random_set_conv(dtype, cin, mlp, act, &mut r)?;
+            let c = random_case(dtype, n, cin, stride, k, offset, &mut r)?;
+            let fast =
+                conv.forward(&c.xyz, &c.feats, &c.centres, &c.group, Mode::EvalInputStats)?;
+            // (without activation the generic path runs, on the graph of these variables)
+            assert!(
+                !act || !fast.track_op(),
+                "the inference path builds a graph"
+            );
+            assert_eq!(fast.dims(), &[c.group.m, mlp[mlp.len() - 1]]);
+            // the generic path with the batch statistics: in EvalInputStats, and in Train
+            // (the same normalisation, differentiable)
+            for mode in [Mode::EvalInputStats, Mode::Train] {
+                let reference =
+                    conv.forward_generic(&c.xyz, &c.feats, &c.centres, &c.group, mode)?;
+                let (d, scale) = diff_and_scale(&fast, &reference)?;
+                assert!(
+                    d <= tolerance * scale.max(1.0),
+                    "{dtype:?} in {cin} mlp {mlp:?} act {act} n {n} k {k}: differs by {d} (magnitude {scale})"
+                );
+                assert!(scale > 0.0, "degenerate case {mlp:?}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn set_conv_input_stats_path_equals_the_differentiable_one_f32() -> Result<()> {
+        check_input_stats_path(DType::F32, 1e-4)
+    }
+
+    #[test]
+    fn set_conv_input_stats_path_equals_the_differentiable_one_f64() -> Result<()> {
+        check_input_stats_path(DType::F64, 1e-10)
+    }
+
+    #[test]
+    fn set_conv_input_stats_path_is_deterministic() -> Result<()> {
+        let mut r = ChaCha8Rng::seed_from_u64(3);
+        let conv = random_set_conv(DType::F32, 64, &[128, 128, 128], true, &mut r)?;
+        let c = random_case(DType::F32, 600, 64, 2, 32, 0.0, &mut r)?;
+        let run = || -> Result<Vec<f32>> {
+            conv.forward(&c.xyz, &c.feats, &c.centres, &c.group, Mode::EvalInputStats)?
+                .flatten_all()?
+                .to_vec1::<f32>()
+        };
+        let a = run()?;
+        // a one-thread pool schedules the chunks differently: same bits
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let b = pool.install(run)?;
+        assert_eq!(a, b);
         Ok(())
     }
 }

@@ -594,6 +594,441 @@ impl CustomOp2 for BiasAdd {
     }
 }
 
+/// Per-column count, mean and sum of squared deviations of a set of rows, merged chunk by
+/// chunk (Chan et al.): exact two-pass statistics inside each cache-sized chunk, no
+/// cancellation across chunks, and a merge order fixed by the chunk index.
+#[derive(Clone, Debug)]
+struct Moments {
+    n: f64,
+    mean: Vec<f64>,
+    m2: Vec<f64>,
+}
+
+impl Moments {
+    fn of_rows<T: WithDType>(x: &[T], c: usize) -> Self {
+        let rows = x.len() / c;
+        let mut mean = vec![0f64; c];
+        for row in x.chunks_exact(c) {
+            for (a, v) in mean.iter_mut().zip(row) {
+                *a += v.to_f64();
+            }
+        }
+        for a in &mut mean {
+            *a /= rows as f64;
+        }
+        let mut m2 = vec![0f64; c];
+        for row in x.chunks_exact(c) {
+            for ((a, v), mu) in m2.iter_mut().zip(row).zip(&mean) {
+                let d = v.to_f64() - mu;
+                *a += d * d;
+            }
+        }
+        Self {
+            n: rows as f64,
+            mean,
+            m2,
+        }
+    }
+
+    fn merge(parts: Vec<Moments>) -> Self {
+        let mut it = parts.into_iter();
+        let mut acc = it.next().expect("at least one chunk");
+        for p in it {
+            let n = acc.n + p.n;
+            for j in 0..acc.mean.len() {
+                let d = p.mean[j] - acc.mean[j];
+                acc.mean[j] += d * p.n / n;
+                acc.m2[j] += p.m2[j] + d * d * acc.n * p.n / n;
+            }
+            acc.n = n;
+        }
+        acc
+    }
+
+    /// The batch norm of these statistics (biased variance) as `x * scale + shift`, computed
+    /// exactly as [`BnAct`] does so that both give the same floats.
+    fn scale_shift<T: WithDType>(&self, gamma: &[T], beta: &[T], eps: f64) -> (Vec<T>, Vec<T>) {
+        let mut scale = Vec::with_capacity(gamma.len());
+        let mut shift = Vec::with_capacity(gamma.len());
+        for j in 0..gamma.len() {
+            let var = self.m2[j] / self.n;
+            let s = gamma[j].to_f64() / (var + eps).sqrt();
+            scale.push(T::from_f64(s));
+            shift.push(T::from_f64(beta[j].to_f64() - self.mean[j] * s));
+        }
+        (scale, shift)
+    }
+}
+
+/// `dst [rows, out] = x [rows, in] W^T` for `w [out, in]` (row-major), on the calling thread:
+/// the callers run many of these in parallel, one per chunk of rows.
+fn matmul_wt<T: WithDType>(x: &[T], c_in: usize, w: &[T], c_out: usize, dst: &mut [T]) {
+    let rows = x.len() / c_in;
+    assert!(x.len() == rows * c_in && w.len() == c_out * c_in && dst.len() == rows * c_out);
+    // SAFETY: the asserts above bound every access of the strided views; T is f32 or f64 (the
+    // callers dispatch on the dtype), which gemm supports.
+    unsafe {
+        gemm::gemm(
+            rows,
+            c_out,
+            c_in,
+            dst.as_mut_ptr(),
+            1,
+            c_out as isize,
+            false,
+            x.as_ptr(),
+            1,
+            c_in as isize,
+            w.as_ptr(),
+            c_in as isize,
+            1,
+            T::from_f64(0.0),
+            T::from_f64(1.0),
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// A scratch slice of `n` elements, grown (never shrunk) on demand; callers overwrite it.
+fn scratch<T: WithDType>(v: &mut Vec<T>, n: usize) -> &mut [T] {
+    if v.len() < n {
+        v.resize(n, T::zero());
+    }
+    &mut v[..n]
+}
+
+/// The first layer of a set_conv applied per point (`x [N, c]`), its per-centre correction
+/// (`corr [M, c]`) and the neighbour lists (`idx [M*k]`): `z1[m*k + j] = x[idx[m*k + j]] - corr[m]`.
+#[derive(Clone, Copy)]
+struct FirstLayer<'a, T> {
+    x: &'a [T],
+    corr: &'a [T],
+    c: usize,
+    idx: &'a [u32],
+    k: usize,
+}
+
+impl<T: WithDType> FirstLayer<'_, T> {
+    /// Writes `z1` of centres `m0..`, or with `affine` `relu(z1 * scale + shift)` (the batch
+    /// norm + ReLU of [`BnAct`], same floats), into `out` (whole centres of `k * c`).
+    fn gather(&self, m0: usize, affine: Option<(&[T], &[T])>, out: &mut [T]) {
+        let Self { x, corr, c, idx, k } = *self;
+        let zero = T::zero();
+        for (mi, o) in out.chunks_mut(k * c).enumerate() {
+            let m = m0 + mi;
+            let cr = &corr[m * c..(m + 1) * c];
+            for (j, orow) in o.chunks_mut(c).enumerate() {
+                let src = idx[m * k + j] as usize;
+                let xr = &x[src * c..(src + 1) * c];
+                match affine {
+                    None => {
+                        for q in 0..c {
+                            orow[q] = xr[q] - cr[q];
+                        }
+                    }
+                    Some((s, t)) => {
+                        for q in 0..c {
+                            let v = (xr[q] - cr[q]) * s[q] + t[q];
+                            orow[q] = if v < zero { zero } else { v };
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `out = relu(z * scale + shift)` row by row (the batch norm + ReLU of [`BnAct`]).
+fn affine_relu<T: WithDType>(z: &[T], scale: &[T], shift: &[T], out: &mut [T]) {
+    let c = scale.len();
+    let zero = T::zero();
+    for (orow, zrow) in out.chunks_mut(c).zip(z.chunks(c)) {
+        for q in 0..c {
+            let v = zrow[q] * scale[q] + shift[q];
+            orow[q] = if v < zero { zero } else { v };
+        }
+    }
+}
+
+/// One layer after the first of a set_conv's MLP for [`set_conv_input_stats`]: 1x1 convolution
+/// weight `[out, in]` and its batch norm's `gamma`, `beta`.
+pub struct StatsLayer<'a> {
+    pub weight: &'a Tensor,
+    pub gamma: &'a Tensor,
+    pub beta: &'a Tensor,
+}
+
+/// Inference path of a set_conv whose batch norms use the batch statistics of their input
+/// (Mode::EvalInputStats): `max_j relu(bn_L(W_L ... relu(bn_1(x[idx_mj] - corr_m))))`.
+///
+/// `per_point [N, C1]` is the first layer applied per point, `corr [M, C1]` its per-centre
+/// correction, `bn1` the first batch norm's `(gamma, beta)`, `rest` the other layers. No autograd, and
+/// no `[M*k, C]` tensor for the first and the last layer:
+/// - the first layer's statistics come from a gather pass that only reads (chunk by chunk),
+///   and its normalisation + ReLU is applied while gathering each chunk's rows;
+/// - the middle layers (3-layer MLPs) are written once in full, since their statistics are
+///   needed before the next layer can start; each chunk's statistics are taken while it is in
+///   cache;
+/// - the last layer is computed chunk by chunk and reduced at once to its column statistics and
+///   the per-centre maximum *and* minimum: `relu(s z + t)` is non-decreasing in `z` for `s >= 0`
+///   and non-increasing for `s < 0`, so the maximum over the neighbours is `relu(s max z + t)`
+///   or `relu(s min z + t)` (exactly, in floating point too), whatever the sign of the
+///   batch-norm weight.
+///
+/// Chunks are whole centres of a size fixed by the shapes (not the thread count), so the result
+/// does not depend on the scheduling.
+pub fn set_conv_input_stats(
+    per_point: &Tensor,
+    corr: &Tensor,
+    idx: &[u32],
+    k: usize,
+    bn1: (&Tensor, &Tensor),
+    rest: &[StatsLayer<'_>],
+    eps: f64,
+) -> Result<Tensor> {
+    let (n, c1) = per_point.dims2()?;
+    let (m, c1b) = corr.dims2()?;
+    if c1 != c1b || k == 0 || m * k != idx.len() {
+        bail!(
+            "set-conv-input-stats: shapes [{n},{c1}] / [{m},{c1b}] do not fit {} indices with k={k}",
+            idx.len()
+        );
+    }
+    if let Some(bad) = idx.iter().find(|&&i| i as usize >= n) {
+        bail!("set-conv-input-stats: index {bad} out of range for {n} points");
+    }
+    let mut c_in = c1;
+    for (i, l) in rest.iter().enumerate() {
+        let (o, ci) = l.weight.dims2()?;
+        if ci != c_in {
+            bail!(
+                "set-conv-input-stats: layer {} takes {ci} channels, gets {c_in}",
+                i + 2
+            );
+        }
+        c_in = o;
+    }
+    let dev = per_point.device().clone();
+    macro_rules! go {
+        ($t:ty) => {{
+            let vec = |t: &Tensor| -> Result<Vec<$t>> { t.flatten_all()?.to_vec1::<$t>() };
+            let layers = rest
+                .iter()
+                .map(|l| {
+                    Ok((
+                        vec(l.weight)?,
+                        l.weight.dim(0)?,
+                        vec(l.gamma)?,
+                        vec(l.beta)?,
+                    ))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let (g1, b1) = (vec(bn1.0)?, vec(bn1.1)?);
+            let pp = per_point.contiguous()?;
+            let cc = corr.contiguous()?;
+            let (sp, lp) = pp.storage_and_layout();
+            let (sc, lc) = cc.storage_and_layout();
+            let (Storage::Cpu(sp), Storage::Cpu(sc)) = (&*sp, &*sc) else {
+                bail!("set-conv-input-stats runs on the CPU only")
+            };
+            let out = input_stats_impl::<$t>(
+                FirstLayer {
+                    x: contiguous(sp, lp, "set-conv-input-stats")?,
+                    corr: contiguous(sc, lc, "set-conv-input-stats")?,
+                    c: c1,
+                    idx,
+                    k,
+                },
+                (&g1, &b1),
+                &layers,
+                eps,
+            );
+            let c_out = out.len() / m.max(1);
+            Tensor::from_vec(out, (m, c_out), &dev)
+        }};
+    }
+    match per_point.dtype() {
+        candle_core::DType::F32 => go!(f32),
+        candle_core::DType::F64 => go!(f64),
+        d => bail!("set-conv-input-stats: unsupported dtype {d:?}"),
+    }
+}
+
+/// Elements of the widest layer per chunk of rows (256 KiB of f32: the chunk's input and output
+/// stay in a core's L2 between the gather, the matmul and the statistics).
+const CHUNK_ELEMS: usize = 1 << 16;
+
+/// `(weight [out*in], out, gamma, beta)` of a layer after the first.
+type LayerData<T> = (Vec<T>, usize, Vec<T>, Vec<T>);
+
+/// Per-thread buffers of one chunk: a layer's input rows and its pre-activation rows.
+struct Scratch<T> {
+    a: Vec<T>,
+    z: Vec<T>,
+}
+
+impl<T> Scratch<T> {
+    fn new() -> Self {
+        Self {
+            a: Vec::new(),
+            z: Vec::new(),
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn input_stats_impl<T: WithDType>(
+    first: FirstLayer<'_, T>,
+    bn1: (&[T], &[T]),
+    rest: &[LayerData<T>],
+    eps: f64,
+) -> Vec<T> {
+    let (c1, k) = (first.c, first.k);
+    let m = first.idx.len() / k;
+    if m == 0 {
+        return Vec::new();
+    }
+    let widest = rest.iter().map(|l| l.1).fold(c1, usize::max);
+    // whole centres per chunk, and at least 8 chunks when there are enough centres
+    let cm = (CHUNK_ELEMS / (k * widest))
+        .max(1)
+        .min(m.div_ceil(8).max(1));
+    let Some(((w_last, c_last, g_last, b_last), middle)) = rest.split_last() else {
+        // one layer: the statistics and the extremes of z1 in the same gather pass
+        return last_layer(m, k, cm, c1, bn1, eps, |m0, mc, scr: &mut Scratch<T>| {
+            let z = scratch(&mut scr.z, mc * k * c1);
+            first.gather(m0, None, z);
+        });
+    };
+    // statistics of the first layer: a gather pass that writes nothing outside its chunk
+    let starts: Vec<usize> = (0..m).step_by(cm).collect();
+    let parts: Vec<Moments> = starts
+        .par_iter()
+        .map_init(Vec::new, |buf, &m0| {
+            let mc = cm.min(m - m0);
+            let z = scratch(buf, mc * k * c1);
+            first.gather(m0, None, z);
+            Moments::of_rows(z, c1)
+        })
+        .collect();
+    let mut affine = Moments::merge(parts).scale_shift(bn1.0, bn1.1, eps);
+    // the previous layer's pre-activation in full `[M*k, c]` (None: the first layer, gathered)
+    let mut prev: Option<(Vec<T>, usize)> = None;
+    // Writes the normalised input of the next layer for centres m0..m0+mc into `a`; returns
+    // its channel count.
+    fn input<T: WithDType>(
+        prev: &Option<(Vec<T>, usize)>,
+        first: FirstLayer<'_, T>,
+        affine: &(Vec<T>, Vec<T>),
+        m0: usize,
+        mc: usize,
+        a: &mut Vec<T>,
+    ) -> usize {
+        let (c1, k) = (first.c, first.k);
+        match prev {
+            None => {
+                let a = scratch(a, mc * k * c1);
+                first.gather(m0, Some((&affine.0, &affine.1)), a);
+                c1
+            }
+            Some((z, c)) => {
+                let a = scratch(a, mc * k * c);
+                affine_relu(&z[m0 * k * c..(m0 + mc) * k * c], &affine.0, &affine.1, a);
+                *c
+            }
+        }
+    }
+    for (w, c_out, g, b) in middle {
+        let c_out = *c_out;
+        let mut z = output::<T>(m * k * c_out);
+        let parts: Vec<Moments> = z
+            .par_chunks_mut(cm * k * c_out)
+            .enumerate()
+            .map_init(Vec::new, |a, (ci, zc)| {
+                let mc = zc.len() / (k * c_out);
+                let c_in = input(&prev, first, &affine, ci * cm, mc, a);
+                matmul_wt(&a[..mc * k * c_in], c_in, w, c_out, zc);
+                Moments::of_rows(zc, c_out)
+            })
+            .collect();
+        affine = Moments::merge(parts).scale_shift(g, b, eps);
+        prev = Some((z, c_out));
+    }
+    let c_last = *c_last;
+    last_layer(
+        m,
+        k,
+        cm,
+        c_last,
+        (g_last, b_last),
+        eps,
+        |m0, mc, scr: &mut Scratch<T>| {
+            let c_in = input(&prev, first, &affine, m0, mc, &mut scr.a);
+            let z = scratch(&mut scr.z, mc * k * c_last);
+            matmul_wt(&scr.a[..mc * k * c_in], c_in, w_last, c_last, z);
+        },
+    )
+}
+
+/// The last layer of [`set_conv_input_stats`]: `fill(m0, mc, scratch)` leaves the
+/// pre-activation of centres `m0..m0+mc` in `scratch.z`; each chunk is reduced to its column
+/// statistics and per-centre maximum and minimum, then `relu(s * (max or min) + t)`.
+#[allow(clippy::too_many_arguments)]
+fn last_layer<T: WithDType>(
+    m: usize,
+    k: usize,
+    cm: usize,
+    c: usize,
+    bn: (&[T], &[T]),
+    eps: f64,
+    fill: impl Fn(usize, usize, &mut Scratch<T>) + Sync,
+) -> Vec<T> {
+    // per centre: the column maxima, then the column minima
+    let mut ext = output::<T>(m * 2 * c);
+    let parts: Vec<Moments> = ext
+        .par_chunks_mut(cm * 2 * c)
+        .enumerate()
+        .map_init(Scratch::new, |scr, (ci, e)| {
+            let mc = e.len() / (2 * c);
+            fill(ci * cm, mc, scr);
+            let z = &scr.z[..mc * k * c];
+            for (grp, er) in z.chunks_exact(k * c).zip(e.chunks_exact_mut(2 * c)) {
+                let (mx, mn) = er.split_at_mut(c);
+                mx.copy_from_slice(&grp[..c]);
+                mn.copy_from_slice(&grp[..c]);
+                for row in grp.chunks_exact(c).skip(1) {
+                    for q in 0..c {
+                        if row[q] > mx[q] {
+                            mx[q] = row[q];
+                        }
+                        if row[q] < mn[q] {
+                            mn[q] = row[q];
+                        }
+                    }
+                }
+            }
+            Moments::of_rows(z, c)
+        })
+        .collect();
+    let (s, t) = Moments::merge(parts).scale_shift(bn.0, bn.1, eps);
+    let zero = T::zero();
+    let mut out = output::<T>(m * c);
+    out.par_chunks_mut(c)
+        .zip(ext.par_chunks(2 * c))
+        .with_min_len(64)
+        .for_each(|(o, er)| {
+            for q in 0..c {
+                let z = if s[q] >= zero { er[q] } else { er[c + q] };
+                let v = z * s[q] + t[q];
+                o[q] = if v < zero { zero } else { v };
+            }
+        });
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
