@@ -605,29 +605,28 @@ struct Moments {
 }
 
 impl Moments {
+    /// One pass of shifted sums (shift = the first row, so no cancellation for data far from
+    /// 0): `mean = shift + S1/n`, `M2 = S2 - S1^2/n`.
     fn of_rows<T: WithDType>(x: &[T], c: usize) -> Self {
         let rows = x.len() / c;
-        let mut mean = vec![0f64; c];
-        for row in x.chunks_exact(c) {
-            for (a, v) in mean.iter_mut().zip(row) {
-                *a += v.to_f64();
+        let shift: Vec<f64> = x[..c].iter().map(|v| v.to_f64()).collect();
+        let mut s1 = vec![0f64; c];
+        let mut s2 = vec![0f64; c];
+        for row in x.chunks_exact(c).skip(1) {
+            for (((a, b), v), sh) in s1.iter_mut().zip(s2.iter_mut()).zip(row).zip(&shift) {
+                let d = v.to_f64() - sh;
+                *a += d;
+                *b += d * d;
             }
         }
-        for a in &mut mean {
-            *a /= rows as f64;
-        }
-        let mut m2 = vec![0f64; c];
-        for row in x.chunks_exact(c) {
-            for ((a, v), mu) in m2.iter_mut().zip(row).zip(&mean) {
-                let d = v.to_f64() - mu;
-                *a += d * d;
-            }
-        }
-        Self {
-            n: rows as f64,
-            mean,
-            m2,
-        }
+        let n = rows as f64;
+        let mean = shift.iter().zip(&s1).map(|(sh, a)| sh + a / n).collect();
+        let m2 = s1
+            .iter()
+            .zip(&s2)
+            .map(|(a, b)| (b - a * a / n).max(0.0))
+            .collect();
+        Self { n, mean, m2 }
     }
 
     fn merge(parts: Vec<Moments>) -> Self {
@@ -1000,13 +999,10 @@ fn last_layer<T: WithDType>(
                 mx.copy_from_slice(&grp[..c]);
                 mn.copy_from_slice(&grp[..c]);
                 for row in grp.chunks_exact(c).skip(1) {
-                    for q in 0..c {
-                        if row[q] > mx[q] {
-                            mx[q] = row[q];
-                        }
-                        if row[q] < mn[q] {
-                            mn[q] = row[q];
-                        }
+                    // zipped (no bounds checks) and branch-free selects: vector max/min
+                    for ((v, hi), lo) in row.iter().zip(mx.iter_mut()).zip(mn.iter_mut()) {
+                        *hi = if *v > *hi { *v } else { *hi };
+                        *lo = if *v < *lo { *v } else { *lo };
                     }
                 }
             }

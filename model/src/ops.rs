@@ -50,10 +50,9 @@ fn first_max_rows<T: WithDType + PartialOrd>(
                 }
             }
             None => {
-                for j in 0..c {
-                    if row[j] > out_val[j] {
-                        out_val[j] = row[j];
-                    }
+                // zipped (no bounds checks) and a branch-free select: vector max
+                for (o, v) in out_val.iter_mut().zip(row) {
+                    *o = if *v > *o { *v } else { *o };
                 }
             }
         }
