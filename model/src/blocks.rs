@@ -3,8 +3,7 @@
 
 use crate::Mode;
 use crate::fused::{
-    BiasAdd, BnAct, GatherSub, GatherSubRelu, InverseIndex, StatsLayer, column_stats,
-    set_conv_input_stats,
+    BiasAdd, BnAct, GatherSub, InferenceLayer, InverseIndex, column_stats, set_conv_inference,
 };
 use crate::ops::{gather_max, group_max};
 use candle_core::{DType, Device, Result, Tensor, Var};
@@ -92,15 +91,10 @@ impl BatchNorm {
         })
     }
 
-    /// The affine map `y = x * scale + shift` this layer applies in Mode::Eval (constants: the
-    /// running estimates are variables, which would otherwise put the inference path on the
-    /// autograd graph).
-    pub fn eval_scale_shift(&self) -> Result<(Tensor, Tensor)> {
-        let running_var = self.running_var.as_tensor().detach();
-        let running_mean = self.running_mean.as_tensor().detach();
-        let scale = (self.weight.detach() * (running_var + BN_EPS)?.sqrt()?.recip()?)?;
-        let shift = (self.bias.detach() - (running_mean * &scale)?)?;
-        Ok((scale, shift))
+    /// The running estimates `(mean, variance)` (what Mode::Eval normalises with), in f64.
+    pub fn running_stats(&self) -> Result<(Vec<f64>, Vec<f64>)> {
+        let read = |v: &Var| v.as_tensor().to_dtype(DType::F64)?.to_vec1::<f64>();
+        Ok((read(&self.running_mean)?, read(&self.running_var)?))
     }
 
     /// Batch norm followed (with `relu`) by a ReLU, as one fused op.
@@ -108,16 +102,7 @@ impl BatchNorm {
         let x = x.contiguous()?;
         let (mean, inv, batch_stats) = match mode {
             Mode::Eval => {
-                let rm = self
-                    .running_mean
-                    .as_tensor()
-                    .to_dtype(DType::F64)?
-                    .to_vec1::<f64>()?;
-                let rv = self
-                    .running_var
-                    .as_tensor()
-                    .to_dtype(DType::F64)?
-                    .to_vec1::<f64>()?;
+                let (rm, rv) = self.running_stats()?;
                 (
                     rm,
                     rv.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect(),
@@ -254,9 +239,8 @@ impl SetConv {
         mode: Mode,
     ) -> Result<Tensor> {
         match mode {
-            Mode::Eval if self.act => self.forward_eval(xyz, feats, centres, group),
-            Mode::EvalInputStats if self.act => {
-                self.forward_input_stats(xyz, feats, centres, group)
+            Mode::Eval | Mode::EvalInputStats if self.act => {
+                self.forward_inference(xyz, feats, centres, group, mode)
             }
             // Without activation there is no batch norm: the generic path is already
             // gather + max fused and the same in every mode.
@@ -300,86 +284,22 @@ impl SetConv {
         group_max(&x, k)
     }
 
-    /// Inference path (no gradient): each batch norm folded into its linear layer
-    /// (`W' = diag(scale) W`, bias = shift), centres processed in chunks so the grouped rows stay
-    /// in cache, ReLU fused into the gather and the bias adds, and the maximum taken before the
-    /// last layer's bias and ReLU (both monotone, so the result is the same).
-    fn forward_eval(
+    /// Inference paths of Mode::Eval and Mode::EvalInputStats (no gradient), see
+    /// [`set_conv_inference`]: chunks of centres whose grouped rows stay in cache, one matmul per
+    /// chunk and layer, batch norm + ReLU fused into the gather and into the next layer's input,
+    /// the maximum over the neighbours taken before the last normalisation (from the maximum
+    /// or the minimum, by the sign of the scale). The batch statistics of EvalInputStats need a
+    /// whole layer before it can be normalised: the first layer is gathered twice (statistics,
+    /// then the normalised rows), middle layers are written once, the last layer's statistics
+    /// are taken with its extremes. The first layer is applied per point as in
+    /// [`Self::forward_generic`], with the same floats.
+    fn forward_inference(
         &self,
         xyz: &Tensor,
         feats: &Tensor,
         centres: &Tensor,
         group: &Group,
-    ) -> Result<Tensor> {
-        let folded: Vec<(Tensor, Tensor)> = self
-            .convs
-            .iter()
-            .zip(&self.bns)
-            .map(|(conv, bn)| {
-                let (scale, shift) = bn.eval_scale_shift()?;
-                let w = conv.weight().detach().broadcast_mul(&scale.unsqueeze(1)?)?;
-                Ok((w, shift))
-            })
-            .collect::<Result<_>>()?;
-        let (w1, b1) = &folded[0];
-        let per_point = Tensor::cat(&[xyz, feats], 1)?
-            .matmul(&w1.t()?)?
-            .contiguous()?;
-        let corr = centres
-            .matmul(&w1.narrow(1, 0, 3)?.t()?)?
-            .broadcast_sub(b1)?
-            .contiguous()?;
-        let (m, k) = (group.m, group.k);
-        let widest = folded
-            .iter()
-            .map(|(w, _)| w.dim(0).unwrap_or(1))
-            .max()
-            .unwrap_or(1);
-        // about 512 KiB of grouped rows per chunk (stays in L2 for the next matmul)
-        let chunk = ((1usize << 17) / (k * widest)).clamp(1, m.max(1));
-        let wts: Vec<Tensor> = folded.iter().map(|(w, _)| w.t()).collect::<Result<_>>()?;
-        let mut outs = Vec::with_capacity(m.div_ceil(chunk));
-        let mut m0 = 0;
-        while m0 < m {
-            let m1 = (m0 + chunk).min(m);
-            let op = GatherSubRelu {
-                idx: group.idx.clone(),
-                k,
-                m0,
-                m1,
-            };
-            let mut x = per_point.apply_op2_no_bwd(&corr, &op)?;
-            if folded.len() == 1 {
-                outs.push(group_max(&x, k)?);
-            } else {
-                for (wt, (_, b)) in wts.iter().zip(&folded).skip(1).take(folded.len() - 2) {
-                    x = x.matmul(wt)?.apply_op2_no_bwd(b, &BiasAdd { relu: true })?;
-                }
-                let y = x.matmul(wts.last().unwrap())?;
-                let (_, b) = folded.last().unwrap();
-                outs.push(group_max(&y, k)?.apply_op2_no_bwd(b, &BiasAdd { relu: true })?);
-            }
-            m0 = m1;
-        }
-        if outs.len() == 1 {
-            Ok(outs.pop().unwrap())
-        } else {
-            Tensor::cat(&outs, 0)
-        }
-    }
-
-    /// Inference path of Mode::EvalInputStats (no gradient): the batch statistics need a whole
-    /// layer before it can be normalised, so nothing folds into the weights as in Mode::Eval;
-    /// instead [`set_conv_input_stats`] gathers the first layer twice (statistics, then the
-    /// normalised rows), writes only the middle layers in full and reduces the last layer chunk
-    /// by chunk to its statistics and per-centre extremes. The first layer is applied per point
-    /// as in [`Self::forward_generic`].
-    fn forward_input_stats(
-        &self,
-        xyz: &Tensor,
-        feats: &Tensor,
-        centres: &Tensor,
-        group: &Group,
+        mode: Mode,
     ) -> Result<Tensor> {
         let w1 = self.convs[0].weight().detach();
         let per_point = Tensor::cat(&[xyz.detach(), feats.detach()], 1)?.matmul(&w1.t()?)?;
@@ -390,21 +310,27 @@ impl SetConv {
             .zip(&self.bns)
             .map(|(conv, bn)| (conv.weight().detach(), bn.weight.detach(), bn.bias.detach()))
             .collect();
-        let rest: Vec<StatsLayer> = detached[1..]
+        let layers = detached
             .iter()
-            .map(|(weight, gamma, beta)| StatsLayer {
-                weight,
-                gamma,
-                beta,
+            .zip(&self.bns)
+            .map(|((weight, gamma, beta), bn)| {
+                Ok(InferenceLayer {
+                    weight,
+                    gamma,
+                    beta,
+                    running: match mode {
+                        Mode::Eval => Some(bn.running_stats()?),
+                        _ => None,
+                    },
+                })
             })
-            .collect();
-        set_conv_input_stats(
+            .collect::<Result<Vec<_>>>()?;
+        set_conv_inference(
             &per_point,
             &correction,
             &group.idx,
             group.k,
-            (&detached[0].1, &detached[0].2),
-            &rest,
+            &layers,
             BN_EPS,
         )
     }
@@ -595,9 +521,9 @@ mod tests {
 
     /// (grouped features, MLP widths, with activation, points, centre stride, k, offset of the
     /// cloud): the shapes of the network's set_convs in small, and the edge cases.
-    type InputStatsCase = (usize, &'static [usize], bool, usize, usize, usize, f32);
+    type InferenceCase = (usize, &'static [usize], bool, usize, usize, usize, f32);
 
-    const INPUT_STATS_CASES: &[InputStatsCase] = &[
+    const INFERENCE_CASES: &[InferenceCase] = &[
         (5, &[16, 24, 8], true, 300, 3, 12, 0.0),
         // feature extraction's first level: the features are the coordinates, far from 0
         (3, &[32, 32, 32], true, 512, 2, 32, 25.0),
@@ -614,28 +540,34 @@ mod tests {
         (128, &[128], false, 90, 1, 8, 0.0),
     ];
 
-    fn check_input_stats_path(dtype: DType, tolerance: f64) -> Result<()> {
+    /// Both inference paths against the generic (differentiable) one: Mode::Eval with the
+    /// running estimates, Mode::EvalInputStats with the batch statistics (also the
+    /// normalisation of Mode::Train, run last since it updates the running estimates).
+    fn check_inference_paths(dtype: DType, tolerance: f64) -> Result<()> {
         let mut r = ChaCha8Rng::seed_from_u64(7);
-        for &(cin, mlp, act, n, stride, k, offset) in INPUT_STATS_CASES {
+        for &(cin, mlp, act, n, stride, k, offset) in INFERENCE_CASES {
             let conv = random_set_conv(dtype, cin, mlp, act, &mut r)?;
             let c = random_case(dtype, n, cin, stride, k, offset, &mut r)?;
-            let fast =
-                conv.forward(&c.xyz, &c.feats, &c.centres, &c.group, Mode::EvalInputStats)?;
-            // (without activation the generic path runs, on the graph of these variables)
-            assert!(
-                !act || !fast.track_op(),
-                "the inference path builds a graph"
-            );
-            assert_eq!(fast.dims(), &[c.group.m, mlp[mlp.len() - 1]]);
-            // the generic path with the batch statistics: in EvalInputStats, and in Train
-            // (the same normalisation, differentiable)
-            for mode in [Mode::EvalInputStats, Mode::Train] {
-                let reference =
-                    conv.forward_generic(&c.xyz, &c.feats, &c.centres, &c.group, mode)?;
+            let forward = |mode| conv.forward(&c.xyz, &c.feats, &c.centres, &c.group, mode);
+            let generic = |mode| conv.forward_generic(&c.xyz, &c.feats, &c.centres, &c.group, mode);
+            let checks = [
+                (Mode::Eval, Mode::Eval),
+                (Mode::EvalInputStats, Mode::EvalInputStats),
+                (Mode::EvalInputStats, Mode::Train),
+            ];
+            for (mode, reference_mode) in checks {
+                let fast = forward(mode)?;
+                // (without activation the generic path runs, on the graph of these variables)
+                assert!(
+                    !act || !fast.track_op(),
+                    "the inference path builds a graph"
+                );
+                assert_eq!(fast.dims(), &[c.group.m, mlp[mlp.len() - 1]]);
+                let reference = generic(reference_mode)?;
                 let (d, scale) = diff_and_scale(&fast, &reference)?;
                 assert!(
                     d <= tolerance * scale.max(1.0),
-                    "{dtype:?} in {cin} mlp {mlp:?} act {act} n {n} k {k}: differs by {d} (magnitude {scale})"
+                    "{dtype:?} {mode:?} in {cin} mlp {mlp:?} act {act} n {n} k {k}: differs from {reference_mode:?} by {d} (magnitude {scale})"
                 );
                 assert!(scale > 0.0, "degenerate case {mlp:?}");
             }
@@ -644,33 +576,35 @@ mod tests {
     }
 
     #[test]
-    fn set_conv_input_stats_path_equals_the_differentiable_one_f32() -> Result<()> {
-        check_input_stats_path(DType::F32, 1e-4)
+    fn set_conv_inference_paths_equal_the_differentiable_one_f32() -> Result<()> {
+        check_inference_paths(DType::F32, 1e-4)
     }
 
     #[test]
-    fn set_conv_input_stats_path_equals_the_differentiable_one_f64() -> Result<()> {
-        check_input_stats_path(DType::F64, 1e-10)
+    fn set_conv_inference_paths_equal_the_differentiable_one_f64() -> Result<()> {
+        check_inference_paths(DType::F64, 1e-10)
     }
 
     #[test]
-    fn set_conv_input_stats_path_is_deterministic() -> Result<()> {
+    fn set_conv_inference_paths_are_deterministic() -> Result<()> {
         let mut r = ChaCha8Rng::seed_from_u64(3);
         let conv = random_set_conv(DType::F32, 64, &[128, 128, 128], true, &mut r)?;
         let c = random_case(DType::F32, 600, 64, 2, 32, 0.0, &mut r)?;
-        let run = || -> Result<Vec<f32>> {
-            conv.forward(&c.xyz, &c.feats, &c.centres, &c.group, Mode::EvalInputStats)?
-                .flatten_all()?
-                .to_vec1::<f32>()
-        };
-        let a = run()?;
-        // a one-thread pool schedules the chunks differently: same bits
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .unwrap();
-        let b = pool.install(run)?;
-        assert_eq!(a, b);
+        for mode in [Mode::Eval, Mode::EvalInputStats] {
+            let run = || -> Result<Vec<f32>> {
+                conv.forward(&c.xyz, &c.feats, &c.centres, &c.group, mode)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()
+            };
+            let a = run()?;
+            // a one-thread pool schedules the chunks differently: same bits
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap();
+            let b = pool.install(run)?;
+            assert_eq!(a, b, "{mode:?}");
+        }
         Ok(())
     }
 }

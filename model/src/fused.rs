@@ -446,61 +446,6 @@ impl CustomOp2 for GatherSub {
     }
 }
 
-/// Inference form of [`GatherSub`] for centres `m0..m1` with a ReLU:
-/// `out = relu(x[idx[m*k + j]] - corr[m])`, no backward.
-#[derive(Clone, Debug)]
-pub struct GatherSubRelu {
-    pub idx: Arc<Vec<u32>>,
-    pub k: usize,
-    pub m0: usize,
-    pub m1: usize,
-}
-
-impl CustomOp2 for GatherSubRelu {
-    fn name(&self) -> &'static str {
-        "gather-sub-relu"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (n, c) = l1.shape().dims2()?;
-        let (m, c2) = l2.shape().dims2()?;
-        let (k, m0, m1) = (self.k, self.m0, self.m1);
-        if c != c2 || m * k != self.idx.len() || m1 > m || m0 > m1 {
-            bail!(
-                "gather-sub-relu: shapes [{n},{c}] / [{m},{c2}] do not fit {} indices, k={k}, centres {m0}..{m1}",
-                self.idx.len()
-            );
-        }
-        let idx = &self.idx[m0 * k..m1 * k];
-        let out = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(gather_sub_relu_fwd(
-                contiguous::<f32>(s1, l1, "gather-sub-relu")?,
-                &contiguous::<f32>(s2, l2, "gather-sub-relu")?[m0 * c..m1 * c],
-                c,
-                idx,
-                k,
-                true,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(gather_sub_relu_fwd(
-                contiguous::<f64>(s1, l1, "gather-sub-relu")?,
-                &contiguous::<f64>(s2, l2, "gather-sub-relu")?[m0 * c..m1 * c],
-                c,
-                idx,
-                k,
-                true,
-            )),
-            _ => bail!("gather-sub-relu: only f32 and f64 are supported"),
-        };
-        Ok((out, Shape::from(((m1 - m0) * k, c))))
-    }
-}
-
 /// `y = x + b` (then a ReLU with `relu`) for `x [R, C]`, `b [C]`, with the bias gradient as a
 /// parallel column sum.
 #[derive(Clone, Copy, Debug)]
@@ -644,19 +589,31 @@ impl Moments {
         acc
     }
 
-    /// The batch norm of these statistics (biased variance) as `x * scale + shift`, computed
-    /// exactly as [`BnAct`] does so that both give the same floats.
+    /// The batch norm of these statistics (biased variance) as `x * scale + shift`.
     fn scale_shift<T: WithDType>(&self, gamma: &[T], beta: &[T], eps: f64) -> (Vec<T>, Vec<T>) {
-        let mut scale = Vec::with_capacity(gamma.len());
-        let mut shift = Vec::with_capacity(gamma.len());
-        for j in 0..gamma.len() {
-            let var = self.m2[j] / self.n;
-            let s = gamma[j].to_f64() / (var + eps).sqrt();
-            scale.push(T::from_f64(s));
-            shift.push(T::from_f64(beta[j].to_f64() - self.mean[j] * s));
-        }
-        (scale, shift)
+        let var: Vec<f64> = self.m2.iter().map(|v| v / self.n).collect();
+        bn_affine(&self.mean, &var, gamma, beta, eps)
     }
+}
+
+/// A batch norm with statistics `mean`, `var` as `x * scale + shift`, computed exactly as
+/// [`BnAct`] does (in f64, then cast) so that both give the same floats.
+fn bn_affine<T: WithDType>(
+    mean: &[f64],
+    var: &[f64],
+    gamma: &[T],
+    beta: &[T],
+    eps: f64,
+) -> (Vec<T>, Vec<T>) {
+    let mut scale = Vec::with_capacity(gamma.len());
+    let mut shift = Vec::with_capacity(gamma.len());
+    for j in 0..gamma.len() {
+        let inv = 1.0 / (var[j] + eps).sqrt();
+        let s = inv * gamma[j].to_f64();
+        scale.push(T::from_f64(s));
+        shift.push(T::from_f64(beta[j].to_f64() - mean[j] * s));
+    }
+    (scale, shift)
 }
 
 /// `dst [rows, out] = x [rows, in] W^T` for `w [out, in]` (row-major), on the calling thread:
@@ -722,16 +679,17 @@ impl<T: WithDType> FirstLayer<'_, T> {
             for (j, orow) in o.chunks_mut(c).enumerate() {
                 let src = idx[m * k + j] as usize;
                 let xr = &x[src * c..(src + 1) * c];
+                // zipped loops (no bounds checks, branch-free): vectorised
                 match affine {
                     None => {
-                        for q in 0..c {
-                            orow[q] = xr[q] - cr[q];
+                        for ((o, a), b) in orow.iter_mut().zip(xr).zip(cr) {
+                            *o = *a - *b;
                         }
                     }
                     Some((s, t)) => {
-                        for q in 0..c {
-                            let v = (xr[q] - cr[q]) * s[q] + t[q];
-                            orow[q] = if v < zero { zero } else { v };
+                        for ((((o, a), b), s), t) in orow.iter_mut().zip(xr).zip(cr).zip(s).zip(t) {
+                            let v = (*a - *b) * *s + *t;
+                            *o = if v < zero { zero } else { v };
                         }
                     }
                 }
@@ -745,114 +703,183 @@ fn affine_relu<T: WithDType>(z: &[T], scale: &[T], shift: &[T], out: &mut [T]) {
     let c = scale.len();
     let zero = T::zero();
     for (orow, zrow) in out.chunks_mut(c).zip(z.chunks(c)) {
-        for q in 0..c {
-            let v = zrow[q] * scale[q] + shift[q];
-            orow[q] = if v < zero { zero } else { v };
+        for (((o, v), s), t) in orow.iter_mut().zip(zrow).zip(scale).zip(shift) {
+            let y = *v * *s + *t;
+            *o = if y < zero { zero } else { y };
         }
     }
 }
 
-/// One layer after the first of a set_conv's MLP for [`set_conv_input_stats`]: 1x1 convolution
-/// weight `[out, in]` and its batch norm's `gamma`, `beta`.
-pub struct StatsLayer<'a> {
+/// Per centre (groups of `k` rows of `z [.., c]`): the column maxima, then the column minima,
+/// into `e` (`2c` per centre).
+fn group_extremes<T: WithDType>(z: &[T], k: usize, c: usize, e: &mut [T]) {
+    for (grp, er) in z.chunks_exact(k * c).zip(e.chunks_exact_mut(2 * c)) {
+        let (mx, mn) = er.split_at_mut(c);
+        mx.copy_from_slice(&grp[..c]);
+        mn.copy_from_slice(&grp[..c]);
+        for row in grp.chunks_exact(c).skip(1) {
+            // zipped (no bounds checks) and branch-free selects: vector max/min
+            for ((v, hi), lo) in row.iter().zip(mx.iter_mut()).zip(mn.iter_mut()) {
+                *hi = if *v > *hi { *v } else { *hi };
+                *lo = if *v < *lo { *v } else { *lo };
+            }
+        }
+    }
+}
+
+/// `out = relu(s * z + t)` at the maximum over the group's rows: `relu(s z + t)` is
+/// non-decreasing in `z` for `s >= 0` and non-increasing for `s < 0`, so that is
+/// `relu(s max z + t)` or `relu(s min z + t)`, exactly in floating point too.
+fn finish_extremes<T: WithDType>(e: &[T], scale: &[T], shift: &[T], out: &mut [T]) {
+    let c = scale.len();
+    let zero = T::zero();
+    for (o, er) in out.chunks_exact_mut(c).zip(e.chunks_exact(2 * c)) {
+        let (mx, mn) = er.split_at(c);
+        for q in 0..c {
+            let z = if scale[q] >= zero { mx[q] } else { mn[q] };
+            let v = z * scale[q] + shift[q];
+            o[q] = if v < zero { zero } else { v };
+        }
+    }
+}
+
+/// One layer of a set_conv's MLP for [`set_conv_inference`]: 1x1 convolution weight
+/// `[out, in]` (the first layer's is applied per point by the caller) and its batch norm.
+pub struct InferenceLayer<'a> {
     pub weight: &'a Tensor,
     pub gamma: &'a Tensor,
     pub beta: &'a Tensor,
+    /// Mode::Eval: the running `(mean, variance)`; `None` (Mode::EvalInputStats): the batch
+    /// statistics of the layer's input.
+    pub running: Option<(Vec<f64>, Vec<f64>)>,
 }
 
-/// Inference path of a set_conv whose batch norms use the batch statistics of their input
-/// (Mode::EvalInputStats): `max_j relu(bn_L(W_L ... relu(bn_1(x[idx_mj] - corr_m))))`.
+/// Inference paths of a set_conv with batch norm + ReLU after every layer:
+/// `max_j relu(bn_L(W_L ... relu(bn_1(x[idx_mj] - corr_m))))`, no autograd.
 ///
 /// `per_point [N, C1]` is the first layer applied per point, `corr [M, C1]` its per-centre
-/// correction, `bn1` the first batch norm's `(gamma, beta)`, `rest` the other layers. No autograd, and
-/// no `[M*k, C]` tensor for the first and the last layer:
-/// - the first layer's statistics come from a gather pass that only reads (chunk by chunk),
-///   and its normalisation + ReLU is applied while gathering each chunk's rows;
-/// - the middle layers (3-layer MLPs) are written once in full, since their statistics are
-///   needed before the next layer can start; each chunk's statistics are taken while it is in
-///   cache;
-/// - the last layer is computed chunk by chunk and reduced at once to its column statistics and
-///   the per-centre maximum *and* minimum: `relu(s z + t)` is non-decreasing in `z` for `s >= 0`
-///   and non-increasing for `s < 0`, so the maximum over the neighbours is `relu(s max z + t)`
-///   or `relu(s min z + t)` (exactly, in floating point too), whatever the sign of the
-///   batch-norm weight.
+/// correction. Work goes chunk by chunk (whole centres, rows that stay in a core's L2, one
+/// single-threaded matmul per chunk and layer, chunks in parallel); no `[M*k, C]` tensor is
+/// written for the first and the last layer, whose rows are reduced at once to the per-centre
+/// maximum *and* minimum (see [`finish_extremes`]: exact whatever the sign of the batch-norm
+/// weight).
+/// - Running estimates (Mode::Eval): every normalisation is known up front, so each chunk goes
+///   through all layers in one pass.
+/// - Batch statistics (Mode::EvalInputStats): a layer must be complete before it can be
+///   normalised. The first layer's statistics come from a gather pass that only reads; the
+///   middle layers (3-layer MLPs) are written once in full, their statistics taken per chunk
+///   while in cache; the last layer's statistics are gathered with its extremes.
 ///
-/// Chunks are whole centres of a size fixed by the shapes (not the thread count), so the result
-/// does not depend on the scheduling.
-pub fn set_conv_input_stats(
+/// Either all layers have running estimates or none. Chunks have a size fixed by the shapes
+/// (not the thread count) and statistics are merged in chunk order, so the result does not
+/// depend on the scheduling.
+pub fn set_conv_inference(
     per_point: &Tensor,
     corr: &Tensor,
     idx: &[u32],
     k: usize,
-    bn1: (&Tensor, &Tensor),
-    rest: &[StatsLayer<'_>],
+    layers: &[InferenceLayer<'_>],
     eps: f64,
 ) -> Result<Tensor> {
     let (n, c1) = per_point.dims2()?;
     let (m, c1b) = corr.dims2()?;
-    if c1 != c1b || k == 0 || m * k != idx.len() {
+    if c1 != c1b || k == 0 || m * k != idx.len() || layers.is_empty() {
         bail!(
-            "set-conv-input-stats: shapes [{n},{c1}] / [{m},{c1b}] do not fit {} indices with k={k}",
-            idx.len()
+            "set-conv-inference: shapes [{n},{c1}] / [{m},{c1b}] do not fit {} indices with k={k} and {} layers",
+            idx.len(),
+            layers.len()
         );
     }
     if let Some(bad) = idx.iter().find(|&&i| i as usize >= n) {
-        bail!("set-conv-input-stats: index {bad} out of range for {n} points");
+        bail!("set-conv-inference: index {bad} out of range for {n} points");
     }
     let mut c_in = c1;
-    for (i, l) in rest.iter().enumerate() {
+    for (i, l) in layers.iter().enumerate() {
         let (o, ci) = l.weight.dims2()?;
-        if ci != c_in {
+        if i == 0 {
+            if o != c1 {
+                bail!("set-conv-inference: first layer has {o} outputs, per-point rows {c1}");
+            }
+        } else if ci != c_in {
             bail!(
-                "set-conv-input-stats: layer {} takes {ci} channels, gets {c_in}",
-                i + 2
+                "set-conv-inference: layer {} takes {ci} channels, gets {c_in}",
+                i + 1
+            );
+        }
+        if l.gamma.elem_count() != o || l.beta.elem_count() != o {
+            bail!(
+                "set-conv-inference: layer {} has {o} channels but a batch norm of {}",
+                i + 1,
+                l.gamma.elem_count()
+            );
+        }
+        if let Some((mean, var)) = &l.running
+            && (mean.len() != o || var.len() != o)
+        {
+            bail!(
+                "set-conv-inference: layer {} has {o} channels but running estimates of {}",
+                i + 1,
+                mean.len()
             );
         }
         c_in = o;
+    }
+    let running = layers.iter().filter(|l| l.running.is_some()).count();
+    if running != 0 && running != layers.len() {
+        bail!(
+            "set-conv-inference: running estimates for {running} of {} layers",
+            layers.len()
+        );
     }
     let dev = per_point.device().clone();
     macro_rules! go {
         ($t:ty) => {{
             let vec = |t: &Tensor| -> Result<Vec<$t>> { t.flatten_all()?.to_vec1::<$t>() };
-            let layers = rest
+            let data = layers
                 .iter()
                 .map(|l| {
-                    Ok((
-                        vec(l.weight)?,
-                        l.weight.dim(0)?,
-                        vec(l.gamma)?,
-                        vec(l.beta)?,
-                    ))
+                    Ok(LayerData {
+                        w: vec(l.weight)?,
+                        c_out: l.weight.dim(0)?,
+                        gamma: vec(l.gamma)?,
+                        beta: vec(l.beta)?,
+                    })
                 })
                 .collect::<Result<Vec<_>>>()?;
-            let (g1, b1) = (vec(bn1.0)?, vec(bn1.1)?);
             let pp = per_point.contiguous()?;
             let cc = corr.contiguous()?;
             let (sp, lp) = pp.storage_and_layout();
             let (sc, lc) = cc.storage_and_layout();
             let (Storage::Cpu(sp), Storage::Cpu(sc)) = (&*sp, &*sc) else {
-                bail!("set-conv-input-stats runs on the CPU only")
+                bail!("set-conv-inference runs on the CPU only")
             };
-            let out = input_stats_impl::<$t>(
-                FirstLayer {
-                    x: contiguous(sp, lp, "set-conv-input-stats")?,
-                    corr: contiguous(sc, lc, "set-conv-input-stats")?,
-                    c: c1,
-                    idx,
-                    k,
-                },
-                (&g1, &b1),
-                &layers,
-                eps,
-            );
-            let c_out = out.len() / m.max(1);
-            Tensor::from_vec(out, (m, c_out), &dev)
+            let first = FirstLayer {
+                x: contiguous(sp, lp, "set-conv-inference")?,
+                corr: contiguous(sc, lc, "set-conv-inference")?,
+                c: c1,
+                idx,
+                k,
+            };
+            let out = if running == 0 {
+                input_stats_impl::<$t>(first, &data, eps)
+            } else {
+                let affines: Vec<(Vec<$t>, Vec<$t>)> = layers
+                    .iter()
+                    .zip(&data)
+                    .map(|(l, d)| {
+                        let (mean, var) = l.running.as_ref().expect("checked above");
+                        bn_affine(mean, var, &d.gamma, &d.beta, eps)
+                    })
+                    .collect();
+                running_impl::<$t>(first, &data, &affines)
+            };
+            Tensor::from_vec(out, (m, c_in), &dev)
         }};
     }
     match per_point.dtype() {
         candle_core::DType::F32 => go!(f32),
         candle_core::DType::F64 => go!(f64),
-        d => bail!("set-conv-input-stats: unsupported dtype {d:?}"),
+        d => bail!("set-conv-inference: unsupported dtype {d:?}"),
     }
 }
 
@@ -860,13 +887,20 @@ pub fn set_conv_input_stats(
 /// stay in a core's L2 between the gather, the matmul and the statistics).
 const CHUNK_ELEMS: usize = 1 << 16;
 
-/// `(weight [out*in], out, gamma, beta)` of a layer after the first.
-type LayerData<T> = (Vec<T>, usize, Vec<T>, Vec<T>);
+/// A layer's weight `[c_out * in]` (unused for the first) and batch-norm parameters.
+struct LayerData<T> {
+    w: Vec<T>,
+    c_out: usize,
+    gamma: Vec<T>,
+    beta: Vec<T>,
+}
 
-/// Per-thread buffers of one chunk: a layer's input rows and its pre-activation rows.
+/// Per-thread buffers of one chunk: a layer's input rows, its pre-activation rows and the
+/// per-centre extremes.
 struct Scratch<T> {
     a: Vec<T>,
     z: Vec<T>,
+    e: Vec<T>,
 }
 
 impl<T> Scratch<T> {
@@ -874,15 +908,70 @@ impl<T> Scratch<T> {
         Self {
             a: Vec::new(),
             z: Vec::new(),
+            e: Vec::new(),
         }
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Centres per chunk: whole centres of about [`CHUNK_ELEMS`] of the widest layer, and at least
+/// 8 chunks when there are enough centres.
+fn centres_per_chunk<T>(m: usize, k: usize, layers: &[LayerData<T>]) -> usize {
+    let widest = layers.iter().map(|l| l.c_out).max().unwrap_or(1);
+    (CHUNK_ELEMS / (k * widest))
+        .max(1)
+        .min(m.div_ceil(8).max(1))
+}
+
+/// Mode::Eval: every chunk through all layers in one pass.
+fn running_impl<T: WithDType>(
+    first: FirstLayer<'_, T>,
+    layers: &[LayerData<T>],
+    affines: &[(Vec<T>, Vec<T>)],
+) -> Vec<T> {
+    let k = first.k;
+    let m = first.idx.len() / k;
+    let c_last = layers.last().map(|l| l.c_out).unwrap_or(0);
+    let mut out = output::<T>(m * c_last);
+    if m == 0 {
+        return out;
+    }
+    let cm = centres_per_chunk(m, k, layers);
+    let (s_last, t_last) = affines.last().expect("at least one layer");
+    out.par_chunks_mut(cm * c_last)
+        .enumerate()
+        .for_each_init(Scratch::new, |scr, (ci, o)| {
+            let (m0, mc) = (ci * cm, o.len() / c_last);
+            let Scratch { a, z, e } = scr;
+            if layers.len() == 1 {
+                first.gather(m0, None, scratch(z, mc * k * c_last));
+            } else {
+                let mut c_in = first.c;
+                first.gather(
+                    m0,
+                    Some((&affines[0].0, &affines[0].1)),
+                    scratch(a, mc * k * c_in),
+                );
+                for (i, l) in layers.iter().enumerate().skip(1) {
+                    let zc = scratch(z, mc * k * l.c_out);
+                    matmul_wt(&a[..mc * k * c_in], c_in, &l.w, l.c_out, zc);
+                    if i + 1 < layers.len() {
+                        let (s, t) = &affines[i];
+                        affine_relu(zc, s, t, scratch(a, mc * k * l.c_out));
+                    }
+                    c_in = l.c_out;
+                }
+            }
+            let ec = scratch(e, mc * 2 * c_last);
+            group_extremes(&z[..mc * k * c_last], k, c_last, ec);
+            finish_extremes(ec, s_last, t_last, o);
+        });
+    out
+}
+
+/// Mode::EvalInputStats (see [`set_conv_inference`]).
 fn input_stats_impl<T: WithDType>(
     first: FirstLayer<'_, T>,
-    bn1: (&[T], &[T]),
-    rest: &[LayerData<T>],
+    layers: &[LayerData<T>],
     eps: f64,
 ) -> Vec<T> {
     let (c1, k) = (first.c, first.k);
@@ -890,18 +979,14 @@ fn input_stats_impl<T: WithDType>(
     if m == 0 {
         return Vec::new();
     }
-    let widest = rest.iter().map(|l| l.1).fold(c1, usize::max);
-    // whole centres per chunk, and at least 8 chunks when there are enough centres
-    let cm = (CHUNK_ELEMS / (k * widest))
-        .max(1)
-        .min(m.div_ceil(8).max(1));
-    let Some(((w_last, c_last, g_last, b_last), middle)) = rest.split_last() else {
+    let cm = centres_per_chunk(m, k, layers);
+    let l1 = &layers[0];
+    if layers.len() == 1 {
         // one layer: the statistics and the extremes of z1 in the same gather pass
-        return last_layer(m, k, cm, c1, bn1, eps, |m0, mc, scr: &mut Scratch<T>| {
-            let z = scratch(&mut scr.z, mc * k * c1);
-            first.gather(m0, None, z);
+        return last_layer(m, k, cm, c1, l1, eps, |m0, mc, z: &mut Vec<T>, _| {
+            first.gather(m0, None, scratch(z, mc * k * c1));
         });
-    };
+    }
     // statistics of the first layer: a gather pass that writes nothing outside its chunk
     let starts: Vec<usize> = (0..m).step_by(cm).collect();
     let parts: Vec<Moments> = starts
@@ -913,7 +998,7 @@ fn input_stats_impl<T: WithDType>(
             Moments::of_rows(z, c1)
         })
         .collect();
-    let mut affine = Moments::merge(parts).scale_shift(bn1.0, bn1.1, eps);
+    let mut affine = Moments::merge(parts).scale_shift(&l1.gamma, &l1.beta, eps);
     // the previous layer's pre-activation in full `[M*k, c]` (None: the first layer, gathered)
     let mut prev: Option<(Vec<T>, usize)> = None;
     // Writes the normalised input of the next layer for centres m0..m0+mc into `a`; returns
@@ -929,8 +1014,7 @@ fn input_stats_impl<T: WithDType>(
         let (c1, k) = (first.c, first.k);
         match prev {
             None => {
-                let a = scratch(a, mc * k * c1);
-                first.gather(m0, Some((&affine.0, &affine.1)), a);
+                first.gather(m0, Some((&affine.0, &affine.1)), scratch(a, mc * k * c1));
                 c1
             }
             Some((z, c)) => {
@@ -940,8 +1024,9 @@ fn input_stats_impl<T: WithDType>(
             }
         }
     }
-    for (w, c_out, g, b) in middle {
-        let c_out = *c_out;
+    let (last, middle) = layers[1..].split_last().expect("two layers or more");
+    for l in middle {
+        let c_out = l.c_out;
         let mut z = output::<T>(m * k * c_out);
         let parts: Vec<Moments> = z
             .par_chunks_mut(cm * k * c_out)
@@ -949,79 +1034,63 @@ fn input_stats_impl<T: WithDType>(
             .map_init(Vec::new, |a, (ci, zc)| {
                 let mc = zc.len() / (k * c_out);
                 let c_in = input(&prev, first, &affine, ci * cm, mc, a);
-                matmul_wt(&a[..mc * k * c_in], c_in, w, c_out, zc);
+                matmul_wt(&a[..mc * k * c_in], c_in, &l.w, c_out, zc);
                 Moments::of_rows(zc, c_out)
             })
             .collect();
-        affine = Moments::merge(parts).scale_shift(g, b, eps);
+        affine = Moments::merge(parts).scale_shift(&l.gamma, &l.beta, eps);
         prev = Some((z, c_out));
     }
-    let c_last = *c_last;
+    let c_last = last.c_out;
     last_layer(
         m,
         k,
         cm,
         c_last,
-        (g_last, b_last),
+        last,
         eps,
-        |m0, mc, scr: &mut Scratch<T>| {
-            let c_in = input(&prev, first, &affine, m0, mc, &mut scr.a);
-            let z = scratch(&mut scr.z, mc * k * c_last);
-            matmul_wt(&scr.a[..mc * k * c_in], c_in, w_last, c_last, z);
+        |m0, mc, z: &mut Vec<T>, a: &mut Vec<T>| {
+            let c_in = input(&prev, first, &affine, m0, mc, a);
+            matmul_wt(
+                &a[..mc * k * c_in],
+                c_in,
+                &last.w,
+                c_last,
+                scratch(z, mc * k * c_last),
+            );
         },
     )
 }
 
-/// The last layer of [`set_conv_input_stats`]: `fill(m0, mc, scratch)` leaves the
-/// pre-activation of centres `m0..m0+mc` in `scratch.z`; each chunk is reduced to its column
-/// statistics and per-centre maximum and minimum, then `relu(s * (max or min) + t)`.
-#[allow(clippy::too_many_arguments)]
+/// The last layer with batch statistics: `fill(m0, mc, z, a)` leaves the pre-activation of
+/// centres `m0..m0+mc` in `z` (`a`: scratch for its input); each chunk is reduced to its column
+/// statistics and per-centre extremes, then [`finish_extremes`].
 fn last_layer<T: WithDType>(
     m: usize,
     k: usize,
     cm: usize,
     c: usize,
-    bn: (&[T], &[T]),
+    layer: &LayerData<T>,
     eps: f64,
-    fill: impl Fn(usize, usize, &mut Scratch<T>) + Sync,
+    fill: impl Fn(usize, usize, &mut Vec<T>, &mut Vec<T>) + Sync,
 ) -> Vec<T> {
-    // per centre: the column maxima, then the column minima
     let mut ext = output::<T>(m * 2 * c);
     let parts: Vec<Moments> = ext
         .par_chunks_mut(cm * 2 * c)
         .enumerate()
         .map_init(Scratch::new, |scr, (ci, e)| {
             let mc = e.len() / (2 * c);
-            fill(ci * cm, mc, scr);
+            fill(ci * cm, mc, &mut scr.z, &mut scr.a);
             let z = &scr.z[..mc * k * c];
-            for (grp, er) in z.chunks_exact(k * c).zip(e.chunks_exact_mut(2 * c)) {
-                let (mx, mn) = er.split_at_mut(c);
-                mx.copy_from_slice(&grp[..c]);
-                mn.copy_from_slice(&grp[..c]);
-                for row in grp.chunks_exact(c).skip(1) {
-                    // zipped (no bounds checks) and branch-free selects: vector max/min
-                    for ((v, hi), lo) in row.iter().zip(mx.iter_mut()).zip(mn.iter_mut()) {
-                        *hi = if *v > *hi { *v } else { *hi };
-                        *lo = if *v < *lo { *v } else { *lo };
-                    }
-                }
-            }
+            group_extremes(z, k, c, e);
             Moments::of_rows(z, c)
         })
         .collect();
-    let (s, t) = Moments::merge(parts).scale_shift(bn.0, bn.1, eps);
-    let zero = T::zero();
+    let (s, t) = Moments::merge(parts).scale_shift(&layer.gamma, &layer.beta, eps);
     let mut out = output::<T>(m * c);
-    out.par_chunks_mut(c)
-        .zip(ext.par_chunks(2 * c))
-        .with_min_len(64)
-        .for_each(|(o, er)| {
-            for q in 0..c {
-                let z = if s[q] >= zero { er[q] } else { er[c + q] };
-                let v = z * s[q] + t[q];
-                o[q] = if v < zero { zero } else { v };
-            }
-        });
+    out.par_chunks_mut(64 * c)
+        .zip(ext.par_chunks(64 * 2 * c))
+        .for_each(|(o, e)| finish_extremes(e, &s, &t, o));
     out
 }
 
