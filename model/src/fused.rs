@@ -539,6 +539,53 @@ impl CustomOp2 for BiasAdd {
     }
 }
 
+/// Calls `$avx512(args)` when the CPU has AVX-512F, else `$portable(args)`. The crate is built
+/// for baseline x86-64, where the f64/f32 loops of the inference kernels get 2-4 SIMD lanes;
+/// the AVX-512 copies are the same code (an `#[inline(always)]` body) compiled with 8-16
+/// lanes. Per-column accumulators are vectorised across columns, so both give the same floats
+/// (no fused multiply-add is formed: Rust does not contract float expressions).
+macro_rules! x86_dispatch {
+    ($portable:ident, $avx512:ident, ($($arg:expr),*)) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F, the only feature the copy is built with.
+                return unsafe { $avx512($($arg),*) };
+            }
+        }
+        $portable($($arg),*)
+    }};
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn moments_avx512<T: WithDType>(x: &[T], c: usize) -> Moments {
+    moments_portable(x, c)
+}
+
+#[inline(always)]
+fn moments_portable<T: WithDType>(x: &[T], c: usize) -> Moments {
+    let rows = x.len() / c;
+    let shift: Vec<f64> = x[..c].iter().map(|v| v.to_f64()).collect();
+    let mut s1 = vec![0f64; c];
+    let mut s2 = vec![0f64; c];
+    for row in x.chunks_exact(c).skip(1) {
+        for (((a, b), v), sh) in s1.iter_mut().zip(s2.iter_mut()).zip(row).zip(&shift) {
+            let d = v.to_f64() - sh;
+            *a += d;
+            *b += d * d;
+        }
+    }
+    let n = rows as f64;
+    let mean = shift.iter().zip(&s1).map(|(sh, a)| sh + a / n).collect();
+    let m2 = s1
+        .iter()
+        .zip(&s2)
+        .map(|(a, b)| (b - a * a / n).max(0.0))
+        .collect();
+    Moments { n, mean, m2 }
+}
+
 /// Per-column count, mean and sum of squared deviations of a set of rows, merged chunk by
 /// chunk (Chan et al.): exact two-pass statistics inside each cache-sized chunk, no
 /// cancellation across chunks, and a merge order fixed by the chunk index.
@@ -553,25 +600,7 @@ impl Moments {
     /// One pass of shifted sums (shift = the first row, so no cancellation for data far from
     /// 0): `mean = shift + S1/n`, `M2 = S2 - S1^2/n`.
     fn of_rows<T: WithDType>(x: &[T], c: usize) -> Self {
-        let rows = x.len() / c;
-        let shift: Vec<f64> = x[..c].iter().map(|v| v.to_f64()).collect();
-        let mut s1 = vec![0f64; c];
-        let mut s2 = vec![0f64; c];
-        for row in x.chunks_exact(c).skip(1) {
-            for (((a, b), v), sh) in s1.iter_mut().zip(s2.iter_mut()).zip(row).zip(&shift) {
-                let d = v.to_f64() - sh;
-                *a += d;
-                *b += d * d;
-            }
-        }
-        let n = rows as f64;
-        let mean = shift.iter().zip(&s1).map(|(sh, a)| sh + a / n).collect();
-        let m2 = s1
-            .iter()
-            .zip(&s2)
-            .map(|(a, b)| (b - a * a / n).max(0.0))
-            .collect();
-        Self { n, mean, m2 }
+        x86_dispatch!(moments_portable, moments_avx512, (x, c))
     }
 
     fn merge(parts: Vec<Moments>) -> Self {
@@ -671,26 +700,48 @@ impl<T: WithDType> FirstLayer<'_, T> {
     /// Writes `z1` of centres `m0..`, or with `affine` `relu(z1 * scale + shift)` (the batch
     /// norm + ReLU of [`BnAct`], same floats), into `out` (whole centres of `k * c`).
     fn gather(&self, m0: usize, affine: Option<(&[T], &[T])>, out: &mut [T]) {
-        let Self { x, corr, c, idx, k } = *self;
-        let zero = T::zero();
-        for (mi, o) in out.chunks_mut(k * c).enumerate() {
-            let m = m0 + mi;
-            let cr = &corr[m * c..(m + 1) * c];
-            for (j, orow) in o.chunks_mut(c).enumerate() {
-                let src = idx[m * k + j] as usize;
-                let xr = &x[src * c..(src + 1) * c];
-                // zipped loops (no bounds checks, branch-free): vectorised
-                match affine {
-                    None => {
-                        for ((o, a), b) in orow.iter_mut().zip(xr).zip(cr) {
-                            *o = *a - *b;
-                        }
+        x86_dispatch!(gather_portable, gather_avx512, (*self, m0, affine, out))
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gather_avx512<T: WithDType>(
+    first: FirstLayer<'_, T>,
+    m0: usize,
+    affine: Option<(&[T], &[T])>,
+    out: &mut [T],
+) {
+    gather_portable(first, m0, affine, out)
+}
+
+#[inline(always)]
+fn gather_portable<T: WithDType>(
+    first: FirstLayer<'_, T>,
+    m0: usize,
+    affine: Option<(&[T], &[T])>,
+    out: &mut [T],
+) {
+    let FirstLayer { x, corr, c, idx, k } = first;
+    let zero = T::zero();
+    for (mi, o) in out.chunks_mut(k * c).enumerate() {
+        let m = m0 + mi;
+        let cr = &corr[m * c..(m + 1) * c];
+        for (j, orow) in o.chunks_mut(c).enumerate() {
+            let src = idx[m * k + j] as usize;
+            let xr = &x[src * c..(src + 1) * c];
+            // zipped loops (no bounds checks, branch-free): vectorised
+            match affine {
+                None => {
+                    for ((o, a), b) in orow.iter_mut().zip(xr).zip(cr) {
+                        *o = *a - *b;
                     }
-                    Some((s, t)) => {
-                        for ((((o, a), b), s), t) in orow.iter_mut().zip(xr).zip(cr).zip(s).zip(t) {
-                            let v = (*a - *b) * *s + *t;
-                            *o = if v < zero { zero } else { v };
-                        }
+                }
+                Some((s, t)) => {
+                    let row = orow.iter_mut().zip(xr).zip(cr);
+                    for (((o, a), b), (s, t)) in row.zip(s.iter().zip(t)) {
+                        let v = (*a - *b) * *s + *t;
+                        *o = if v < zero { zero } else { v };
                     }
                 }
             }
@@ -700,6 +751,21 @@ impl<T: WithDType> FirstLayer<'_, T> {
 
 /// `out = relu(z * scale + shift)` row by row (the batch norm + ReLU of [`BnAct`]).
 fn affine_relu<T: WithDType>(z: &[T], scale: &[T], shift: &[T], out: &mut [T]) {
+    x86_dispatch!(
+        affine_relu_portable,
+        affine_relu_avx512,
+        (z, scale, shift, out)
+    )
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn affine_relu_avx512<T: WithDType>(z: &[T], scale: &[T], shift: &[T], out: &mut [T]) {
+    affine_relu_portable(z, scale, shift, out)
+}
+
+#[inline(always)]
+fn affine_relu_portable<T: WithDType>(z: &[T], scale: &[T], shift: &[T], out: &mut [T]) {
     let c = scale.len();
     let zero = T::zero();
     for (orow, zrow) in out.chunks_mut(c).zip(z.chunks(c)) {
@@ -713,6 +779,17 @@ fn affine_relu<T: WithDType>(z: &[T], scale: &[T], shift: &[T], out: &mut [T]) {
 /// Per centre (groups of `k` rows of `z [.., c]`): the column maxima, then the column minima,
 /// into `e` (`2c` per centre).
 fn group_extremes<T: WithDType>(z: &[T], k: usize, c: usize, e: &mut [T]) {
+    x86_dispatch!(group_extremes_portable, group_extremes_avx512, (z, k, c, e))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn group_extremes_avx512<T: WithDType>(z: &[T], k: usize, c: usize, e: &mut [T]) {
+    group_extremes_portable(z, k, c, e)
+}
+
+#[inline(always)]
+fn group_extremes_portable<T: WithDType>(z: &[T], k: usize, c: usize, e: &mut [T]) {
     for (grp, er) in z.chunks_exact(k * c).zip(e.chunks_exact_mut(2 * c)) {
         let (mx, mn) = er.split_at_mut(c);
         mx.copy_from_slice(&grp[..c]);
@@ -1254,5 +1331,52 @@ mod tests {
             assert!((p - q).abs() < 1e-12);
         }
         Ok(())
+    }
+
+    /// The AVX-512 copies (taken on this machine when it has AVX-512) and the portable code
+    /// give the same floats.
+    #[test]
+    fn dispatched_kernels_equal_the_portable_ones() {
+        let (n, c, k, m) = (50usize, 24usize, 5usize, 7usize);
+        let val = |i: usize| ((i * 7919 % 1013) as f32 / 1013.0 - 0.4) * 3.0;
+        let x: Vec<f32> = (0..n * c).map(val).collect();
+        let corr: Vec<f32> = (0..m * c).map(|i| val(i + 77)).collect();
+        let idx: Vec<u32> = (0..m * k).map(|i| (i * 31 % n) as u32).collect();
+        let s: Vec<f32> = (0..c).map(|i| val(i + 5) - 0.3).collect();
+        let t: Vec<f32> = (0..c).map(|i| val(i + 9)).collect();
+        let first = FirstLayer {
+            x: &x,
+            corr: &corr,
+            c,
+            idx: &idx,
+            k,
+        };
+        for affine in [None, Some((&s[..], &t[..]))] {
+            let mut a = vec![0f32; m * k * c];
+            let mut b = vec![0f32; m * k * c];
+            first.gather(0, affine, &mut a);
+            gather_portable(first, 0, affine, &mut b);
+            assert_eq!(a, b);
+        }
+        let mut z = vec![0f32; m * k * c];
+        first.gather(0, None, &mut z);
+        let (ma, mb) = (Moments::of_rows(&z, c), moments_portable(&z, c));
+        assert_eq!((ma.mean, ma.m2), (mb.mean, mb.m2));
+        let (mut a, mut b) = (vec![0f32; z.len()], vec![0f32; z.len()]);
+        affine_relu(&z, &s, &t, &mut a);
+        affine_relu_portable(&z, &s, &t, &mut b);
+        assert_eq!(a, b);
+        let (mut a, mut b) = (vec![0f32; m * 2 * c], vec![0f32; m * 2 * c]);
+        group_extremes(&z, k, c, &mut a);
+        group_extremes_portable(&z, k, c, &mut b);
+        assert_eq!(a, b);
+        // and the extremes are the column maxima and minima
+        for mi in 0..m {
+            for q in 0..c {
+                let col = (0..k).map(|j| z[(mi * k + j) * c + q]);
+                assert_eq!(a[mi * 2 * c + q], col.clone().fold(f32::MIN, f32::max));
+                assert_eq!(a[mi * 2 * c + c + q], col.fold(f32::MAX, f32::min));
+            }
+        }
     }
 }
