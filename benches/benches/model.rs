@@ -114,9 +114,10 @@ fn stages(c: &mut Criterion) {
     let mut est_input_stats = RcpFlowEstimator::with_seed(1, &RcpConfig::default()).unwrap();
     est_input_stats.set_norm_from_input(true);
     g.throughput(Throughput::Elements(ff + fi + 7 * fit));
-    g.bench_function(format!("{N}+{N} points, 7 iterations, EvalInputStats"), |b| {
-        b.iter(|| black_box(est_input_stats.flow(&src, &tgt, 7).unwrap()))
-    });
+    g.bench_function(
+        format!("{N}+{N} points, 7 iterations, EvalInputStats"),
+        |b| b.iter(|| black_box(est_input_stats.flow(&src, &tgt, 7).unwrap())),
+    );
     g.finish();
     let _ = points_tensor(&src, DType::F32);
 }

@@ -586,9 +586,9 @@ fn moments_portable<T: WithDType>(x: &[T], c: usize) -> Moments {
     Moments { n, mean, m2 }
 }
 
-/// Per-column count, mean and sum of squared deviations of a set of rows, merged chunk by
-/// chunk (Chan et al.): exact two-pass statistics inside each cache-sized chunk, no
-/// cancellation across chunks, and a merge order fixed by the chunk index.
+/// Per-column count, mean and sum of squared deviations of a set of rows, taken per
+/// cache-sized chunk (in f64, shifted by the chunk's first row) and merged chunk by chunk
+/// (Chan et al.: no cancellation across chunks), in an order fixed by the chunk index.
 #[derive(Clone, Debug)]
 struct Moments {
     n: f64,
