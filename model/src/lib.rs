@@ -82,6 +82,7 @@ pub enum Mode {
     /// Running estimates, inference-only fast path in the set_convs (no backward).
     Eval,
     /// Inference with each cloud's own batch statistics (what training with batch 1 sees),
-    /// running estimates untouched. Slower than Eval (no batch-norm folding).
+    /// running estimates untouched. Inference fast path as well (`fused::set_conv_inference`),
+    /// about 10-20 % more CPU than Eval (one more pass for the statistics).
     EvalInputStats,
 }

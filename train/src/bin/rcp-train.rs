@@ -1,7 +1,7 @@
 //! rcp-train: trains the RCP scene-flow network on CPU, resumable from its checkpoints.
 //!
 //! Fresh run:   rcp-train --name stage1 --stage 1 --max-steps 20000
-//! Continue:    rcp-train --name stage1 --resume [--max-steps 40000]
+//! Continue:    rcp-train --name stage1 --resume [--max-steps 40000] [--lr-decay-every N]
 //! Next stage:  rcp-train --name stage2 --stage 2 --init-weights runs/stage1/checkpoint/weights.safetensors
 
 use std::path::PathBuf;
@@ -44,7 +44,8 @@ struct Args {
     batch: Option<usize>,
     #[arg(long)]
     lr: Option<f64>,
-    /// Halve (times --lr-gamma) the learning rate every this many steps.
+    /// Halve (times --lr-gamma) the learning rate every this many steps (with --resume: from now
+    /// on, replacing the checkpoint's schedule).
     #[arg(long)]
     lr_decay_every: Option<u64>,
     #[arg(long)]
@@ -201,6 +202,14 @@ fn main() -> anyhow::Result<()> {
             }
             if let Some(v) = args.val_every {
                 c.val_every = v;
+            }
+            // A changed schedule is a deliberate change of the trajectory from this step on;
+            // the resumed log line records the new configuration.
+            if let Some(e) = args.lr_decay_every {
+                c.lr.every = e;
+            }
+            if let Some(g) = args.lr_gamma {
+                c.lr.gamma = g;
             }
         })
         .with_context(|| format!("resuming {}", run_dir.display()))?
