@@ -1,7 +1,7 @@
 //! In-process inference: load weights once, estimate flow for point slices.
 
 use crate::blocks::{points_tensor, tensor_points};
-use crate::weights::{ModelError, NORM_FROM_INPUT_KEY, check_weights, seeded_init};
+use crate::weights::{ModelError, check_weights, seeded_init};
 use crate::{Mode, RcpConfig, SceneFlowNet};
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
@@ -19,18 +19,9 @@ pub struct RcpFlowEstimator {
 impl RcpFlowEstimator {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
         let w = check_weights(bytes)?;
+        let norm_from_input = w.norm_from_input()?;
         let vb = VarBuilder::from_tensors(w.tensors, DType::F32, &Device::Cpu);
         let net = SceneFlowNet::new(vb, &w.config)?;
-        let norm_from_input = match w.metadata.get(NORM_FROM_INPUT_KEY).map(String::as_str) {
-            None | Some("false") => false,
-            Some("true") => true,
-            Some(other) => {
-                return Err(ModelError::Metadata {
-                    key: NORM_FROM_INPUT_KEY.into(),
-                    problem: format!("expected true or false, found `{other}`"),
-                });
-            }
-        };
         Ok(Self {
             net,
             config: w.config,

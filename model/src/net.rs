@@ -315,7 +315,7 @@ impl FeatureMatching {
     }
 
     /// Returns (flow at every source point, flow at the 1/4 level, the matched flow of the 1/32
-    /// level interpolated to every source point before any gate: what the matching alone says).
+    /// level before any gate: what the matching alone says).
     pub fn forward(
         &self,
         sp: &Pyramid,
@@ -345,7 +345,7 @@ impl FeatureMatching {
             .forward(&sp.levels.t4, &x, &sx.g4_32, mode)?;
         let flow = (sx.i4_1.forward(&residual)? + sx.i32_1.forward(&flow32)?)?;
         let flow_lr = (residual + sx.i32_4.forward(&flow32)?)?;
-        Ok((flow, flow_lr, sx.i32_1.forward(&matched)?))
+        Ok((flow, flow_lr, matched))
     }
 
     pub fn flops(&self, sp: &Pyramid, tp: &Pyramid, sx: &SourceContext) -> u64 {
@@ -681,8 +681,8 @@ impl SceneFlowNet {
         Ok((flow, state))
     }
 
-    /// [`Self::initial_flow`] and the matched flow alone (see [`FeatureMatching::forward`]),
-    /// which the trainer supervises directly.
+    /// [`Self::initial_flow`] and the matched flow alone at the 1/32 level of the source (see
+    /// [`FeatureMatching::forward`]).
     pub fn initial_flow_and_matching(
         &self,
         s: &PairState,
@@ -759,7 +759,8 @@ impl SceneFlowNet {
         Ok(self.forward_with_matching(src, tgt, iterations, mode)?.0)
     }
 
-    /// [`Self::forward`] and the matched flow alone at every source point (training).
+    /// [`Self::forward`] and the matched flow alone interpolated to every source point, which
+    /// the trainer supervises directly.
     pub fn forward_with_matching(
         &self,
         src: &Tensor,
@@ -780,7 +781,7 @@ impl SceneFlowNet {
                 out.push(self.iteration(&s, &mut st, mode)?);
             }
         }
-        Ok((out, matched))
+        Ok((out, s.sx.i32_1.forward(&matched)?))
     }
 
     /// GFLOP counts (linear layers, attention, matching) per stage for a pair already prepared:

@@ -198,6 +198,20 @@ pub struct CheckedWeights {
     pub metadata: HashMap<String, String>,
 }
 
+impl CheckedWeights {
+    /// The file's [`NORM_FROM_INPUT_KEY`] (absent = false); any value but true/false is an error.
+    pub fn norm_from_input(&self) -> Result<bool, ModelError> {
+        match self.metadata.get(NORM_FROM_INPUT_KEY).map(String::as_str) {
+            None | Some("false") => Ok(false),
+            Some("true") => Ok(true),
+            Some(other) => Err(ModelError::Metadata {
+                key: NORM_FROM_INPUT_KEY.into(),
+                problem: format!("expected true or false, found `{other}`"),
+            }),
+        }
+    }
+}
+
 /// Reads and validates a weight file's bytes against the network's variables.
 pub fn check_weights(bytes: &[u8]) -> Result<CheckedWeights, ModelError> {
     let st = safetensors::SafeTensors::deserialize(bytes)

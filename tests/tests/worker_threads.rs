@@ -36,8 +36,8 @@ fn inputs() -> [Pair; 2] {
     })
 }
 
-/// The daemon's ready line. `Daemon::start` returns on seeing it, a moment before its log
-/// reader stores it, hence the short wait.
+/// The daemon's ready line (stored in the log before `Daemon::start` returns; the short wait
+/// only guards against a slow log reader).
 fn ready_line(daemon: &Daemon) -> String {
     let deadline = Instant::now() + Duration::from_secs(5);
     loop {

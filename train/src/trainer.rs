@@ -194,8 +194,9 @@ impl Trainer {
         Self::assemble(cfg, net, varmap, model_cfg, run_dir, None)
     }
 
-    /// Continues the run saved in `run_dir`; `adjust` may change the fields that do not alter
-    /// the trajectory (max_steps, checkpoint interval, validation cadence).
+    /// Continues the run saved in `run_dir`; `adjust` may change the length of the run, the
+    /// checkpoint and validation cadence, and the learning-rate schedule (which then alters the
+    /// trajectory from the resumed step on).
     pub fn resume(
         run_dir: &Path,
         adjust: impl FnOnce(&mut TrainConfig),
@@ -633,6 +634,18 @@ fn validate_config(cfg: &TrainConfig) -> Result<(), TrainError> {
     }
     if cfg.batch == 0 {
         return Err(TrainError::Config("batch must be at least 1".into()));
+    }
+    if !(cfg.lr.gamma > 0.0 && cfg.lr.gamma <= 1.0) || cfg.lr.every == 0 {
+        return Err(TrainError::Config(format!(
+            "learning-rate decay: factor {} must be in (0, 1] and the interval {} at least 1 step",
+            cfg.lr.gamma, cfg.lr.every
+        )));
+    }
+    if !(cfg.loss.matching_weight >= 0.0 && cfg.loss.matching_weight.is_finite()) {
+        return Err(TrainError::Config(format!(
+            "matching weight {} must be finite and at least 0",
+            cfg.loss.matching_weight
+        )));
     }
     if !(cfg.lr.base > 0.0 && cfg.lr.base.is_finite()) {
         return Err(TrainError::Config(format!(

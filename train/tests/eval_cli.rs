@@ -207,6 +207,39 @@ fn flow_command_line_without_subcommand_still_works() {
             .unwrap_or_else(|| panic!("summary.{method}.epe3d in {}", doc["summary"]));
         assert!(epe.is_finite() && epe >= 0.0);
     }
+    // the normalisation follows the weights' metadata unless forced, and is reported
+    let bytes = std::fs::read(&weights).unwrap();
+    let from_input = rcp_model::weights::check_weights(&bytes)
+        .unwrap()
+        .norm_from_input()
+        .unwrap();
+    let expected = if from_input { "input" } else { "running" };
+    assert_eq!(doc["batch_norm"], expected);
+    for (flag, expected) in [
+        ("--bn-batch-stats", "input"),
+        ("--bn-running-stats", "running"),
+    ] {
+        let out = rcp_eval(
+            dir.path(),
+            &[
+                "--sim",
+                "things",
+                "--count",
+                "1",
+                "--points",
+                "512",
+                "--iters",
+                "0",
+                flag,
+                "--weights",
+                weights.to_str().unwrap(),
+                "--json",
+                json.to_str().unwrap(),
+            ],
+        );
+        assert_ok(&out);
+        assert_eq!(read_json(&json)["batch_norm"], expected, "{flag}");
+    }
     // and without a source it still says what to give
     let out = rcp_eval(dir.path(), &[]);
     assert!(!out.status.success());

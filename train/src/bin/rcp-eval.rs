@@ -78,6 +78,9 @@ struct Args {
     /// when the weights' metadata says `norm_from_input=true`).
     #[arg(long)]
     bn_batch_stats: bool,
+    /// Batch norms use the running estimates even when the weights say `norm_from_input=true`.
+    #[arg(long)]
+    bn_running_stats: bool,
     /// One PNG per pair (bird's-eye and front view, and the error).
     #[arg(long)]
     pictures: Option<PathBuf>,
@@ -133,17 +136,26 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
         std::fs::read(&weights).with_context(|| format!("reading {}", weights.display()))?;
     let (net, _varmap, _cfg) = rcp_model::load_scene_flow_bytes(&bytes, DType::F32)
         .with_context(|| format!("loading weights {}", weights.display()))?;
-    let from_input = rcp_model::weights::check_weights(&bytes)?
-        .metadata
-        .get(rcp_model::weights::NORM_FROM_INPUT_KEY)
-        .is_some_and(|v| v == "true");
+    let from_input = rcp_model::weights::check_weights(&bytes)?.norm_from_input()?;
+    if a.bn_batch_stats && a.bn_running_stats {
+        bail!("--bn-batch-stats and --bn-running-stats exclude each other");
+    }
+    let batch_stats = a.bn_batch_stats || (from_input && !a.bn_running_stats);
+    eprintln!(
+        "batch norms: {}",
+        if batch_stats {
+            "each cloud's own statistics"
+        } else {
+            "running estimates"
+        }
+    );
     let mut icp = IcpParams::default();
     if let Some(d) = a.icp_max_distance {
         icp.max_correspondence_distance = d;
     }
     let opts = EvalOptions {
         iterations: a.iters,
-        batch_stats: a.bn_batch_stats || from_input,
+        batch_stats,
         points: a.points,
         icp,
         pictures: a.pictures.clone(),
@@ -188,6 +200,7 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
     if let Some(path) = &a.json {
         let doc = serde_json::json!({
             "title": title,
+            "batch_norm": if batch_stats { "input" } else { "running" },
             "weights": weights.display().to_string(),
             "summary": summary,
             "pairs": results,

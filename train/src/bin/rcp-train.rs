@@ -44,8 +44,9 @@ struct Args {
     batch: Option<usize>,
     #[arg(long)]
     lr: Option<f64>,
-    /// Halve (times --lr-gamma) the learning rate every this many steps (with --resume: from now
-    /// on, replacing the checkpoint's schedule).
+    /// Halve (times --lr-gamma) the learning rate every this many steps. With --resume it
+    /// replaces the checkpoint's schedule, which is a function of the absolute step: the rate
+    /// changes at once to base * gamma^floor(step / every).
     #[arg(long)]
     lr_decay_every: Option<u64>,
     #[arg(long)]
@@ -125,6 +126,10 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
         LossKind::Supervised => LossConfig::supervised(p.weight_first, p.weight_rest),
         LossKind::SelfSupervised => LossConfig::self_supervised(p.weight_first, p.weight_rest),
     };
+    if a.released_start {
+        // the released code has no such term
+        loss.matching_weight = 0.0;
+    }
     if let Some(w) = a.matching_weight {
         loss.matching_weight = w;
     }
@@ -162,6 +167,18 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let run_dir = args.runs_dir.join(&args.name);
+    if args.resume || args.export.is_some() {
+        let fixed = [
+            ("--norm-from-input", args.norm_from_input),
+            ("--released-start", args.released_start),
+            ("--matching-weight", args.matching_weight.is_some()),
+        ];
+        if let Some((flag, _)) = fixed.iter().find(|(_, given)| *given) {
+            bail!(
+                "{flag} sets how a run starts and is stored in its checkpoint; it cannot change with --resume or --export"
+            );
+        }
+    }
     if let Some(out) = &args.export {
         let mut trainer = Trainer::resume(&run_dir, |_| {})
             .with_context(|| format!("loading {}", run_dir.display()))?;
