@@ -628,6 +628,11 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: Option<&rayo
     *loan.user_header_mut() = response;
     match loan.send() {
         Ok(()) => {
+            // Release the borrowed request before waking the client: a client that answers
+            // the response with its next request at once would otherwise find the server
+            // still holding its one borrow (`ExceedsMaxBorrows` in the receive loop), and that
+            // request would wait for the receive loop's next tick.
+            drop(request);
             shared.counters.count(ErrorCode::Ok as u32);
             shared.counters.record_latency(timings.total_us);
             layout::notify_client(notifier, header.reply_token);

@@ -49,13 +49,13 @@ struct Args {
     /// Threads per worker: each worker runs the estimator inside its own rayon pool of T
     /// threads, and rcpd sets RAYON_NUM_THREADS and CANDLE_NUM_THREADS to T, because candle 0.11
     /// reads those process-wide for the number of pieces a matmul is cut into and for its one
-    /// shared elementwise pool (workers take turns on it when T > 1). Unset: no pool per
-    /// worker, every worker uses rayon's global pool (the environment's RAYON_NUM_THREADS, else
-    /// the core count), as before this flag; the default stays so until the workers x threads
-    /// table in BENCHMARKS.md is measured on a quiet machine.
-    #[arg(long, value_name = "T",
+    /// shared elementwise pool (workers take turns on it when T > 1). Default 1 with the
+    /// default 2 workers: the most requests per second measured on this 2-core machine with the
+    /// RCP network (BENCHMARKS.md "Workers": 1.4/s against 1.0/s for 2 workers on one shared
+    /// pool); for the lowest latency of a single client use --workers 1 --worker-threads 2.
+    #[arg(long, value_name = "T", default_value_t = 1,
           value_parser = clap::value_parser!(u16).range(1..=daemon::MAX_WORKER_THREADS as i64))]
-    worker_threads: Option<u16>,
+    worker_threads: u16,
     /// Flow/pose requests that may wait for a worker; beyond it requests get `overloaded`.
     #[arg(long, default_value_t = 8)]
     queue: usize,
@@ -88,14 +88,15 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let previous_env = args.worker_threads.map(|threads| {
+    let worker_threads = Some(args.worker_threads);
+    let previous_env = worker_threads.map(|threads| {
         let before = ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"].map(|k| (k, std::env::var(k)));
         // SAFETY: nothing has started a thread yet (clap parsing does not).
         unsafe { daemon::set_candle_thread_env(usize::from(threads)) };
         before
     });
     init_logging(args.log, &args.log_level);
-    if let (Some(threads), Some(before)) = (args.worker_threads, previous_env) {
+    if let (Some(threads), Some(before)) = (worker_threads, previous_env) {
         for (name, value) in before {
             if let Ok(value) = value
                 && value != threads.to_string()
@@ -132,7 +133,7 @@ fn main() -> ExitCode {
         },
         max_points: args.max_points,
         workers: args.workers,
-        worker_threads: args.worker_threads.map(usize::from),
+        worker_threads: worker_threads.map(usize::from),
         queue_capacity: args.queue,
         max_clients: args.max_clients,
         max_in_flight_per_client: args.max_in_flight,

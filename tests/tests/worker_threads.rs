@@ -64,7 +64,7 @@ fn largest_difference(a: &[[f32; 3]], b: &[[f32; 3]]) -> f32 {
 fn two_single_thread_workers_serve_two_clients_like_the_shared_pool_daemon() {
     let inputs = Arc::new(inputs());
 
-    // Reference: the same network on rayon's global pool (no --worker-threads).
+    // Reference: the same network with the default threads per worker.
     let expected: Vec<Vec<[f32; 3]>> = {
         let service = unique_service("wt-ref");
         let _daemon = Daemon::start(&service, &["--estimator", "rcp", "--workers", "1"]);
