@@ -188,6 +188,19 @@ impl Group {
     }
 }
 
+/// The first linear layer of a set_conv split as `W [x_j - c, f_j] = W [x_j, f_j] - W_xyz c`:
+/// `(per point [N, C1], per-centre correction [M, C1])`.
+fn first_layer(
+    weight: &Tensor,
+    xyz: &Tensor,
+    feats: &Tensor,
+    centres: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let per_point = Tensor::cat(&[xyz, feats], 1)?.matmul(&weight.t()?)?;
+    let correction = centres.matmul(&weight.narrow(1, 0, 3)?.t()?)?;
+    Ok((per_point, correction))
+}
+
 /// PointNet++ set abstraction with kNN grouping (the paper's set_conv): for every centre c and
 /// each of its k neighbours j, a shared MLP on `[x_j - c, f_j]` (1x1 conv without bias,
 /// BatchNorm, ReLU), then the maximum over the neighbours. Without activation (`act = false`:
@@ -259,9 +272,7 @@ impl SetConv {
         mode: Mode,
     ) -> Result<Tensor> {
         let first = &self.convs[0];
-        // per point: W [x_j, f_j] (one matmul), per centre: W_xyz c
-        let per_point = Tensor::cat(&[xyz, feats], 1)?.matmul(&first.weight().t()?)?;
-        let correction = centres.matmul(&first.weight().narrow(1, 0, 3)?.t()?)?; // [M, C1]
+        let (per_point, correction) = first_layer(first.weight(), xyz, feats, centres)?;
         let (m, k) = (group.m, group.k);
         if !self.act {
             // max_j (P_j - corr) = max_j P_j - corr: gather and max fused, no K copies.
@@ -301,9 +312,12 @@ impl SetConv {
         group: &Group,
         mode: Mode,
     ) -> Result<Tensor> {
-        let w1 = self.convs[0].weight().detach();
-        let per_point = Tensor::cat(&[xyz.detach(), feats.detach()], 1)?.matmul(&w1.t()?)?;
-        let correction = centres.detach().matmul(&w1.narrow(1, 0, 3)?.t()?)?;
+        let (per_point, correction) = first_layer(
+            &self.convs[0].weight().detach(),
+            &xyz.detach(),
+            &feats.detach(),
+            &centres.detach(),
+        )?;
         let detached: Vec<(Tensor, Tensor, Tensor)> = self
             .convs
             .iter()

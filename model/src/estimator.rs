@@ -1,6 +1,5 @@
 //! In-process inference: load weights once, estimate flow for point slices.
 
-use crate::blocks::{points_tensor, tensor_points};
 use crate::weights::{ModelError, check_weights, seeded_init};
 use crate::{Mode, RcpConfig, SceneFlowNet};
 use candle_core::{DType, Device};
@@ -92,18 +91,34 @@ impl RcpFlowEstimator {
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<Vec<[f32; 3]>, ModelError> {
-        let s = points_tensor(src, DType::F32)?;
-        let t = points_tensor(tgt, DType::F32)?;
-        let preds = self.net.forward(&s, &t, iterations, self.mode())?;
-        Ok(tensor_points(
-            preds.last().expect("at least the initial flow"),
-        )?)
+        let mut out = vec![[0.0; 3]; src.len()];
+        self.flow_into(src, tgt, iterations, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Self::flow`] written into `out` (`out.len() == src.len()`), e.g. a response buffer in
+    /// shared memory.
+    pub fn flow_into(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+        out: &mut [[f32; 3]],
+    ) -> Result<(), ModelError> {
+        let preds = self.net.forward_points(src, tgt, iterations, self.mode())?;
+        let last = preds.last().expect("at least the initial flow");
+        let flat = last.flatten_all()?.to_vec1::<f32>()?;
+        for (o, v) in out.iter_mut().zip(flat.chunks_exact(3)) {
+            *o = [v[0], v[1], v[2]];
+        }
+        Ok(())
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::blocks::{points_tensor, tensor_points};
     use candle_core::Tensor;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;

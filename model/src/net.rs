@@ -622,17 +622,22 @@ fn check_cloud(t: &Tensor, what: &str) -> Result<Vec<[f32; 3]>> {
     if dims.len() != 2 || dims[1] != 3 {
         bail!("{what}: expected shape [N, 3], got {dims:?}");
     }
-    if dims[0] < MIN_POINTS || dims[0] > MAX_POINTS {
+    let pts = tensor_points(t)?;
+    check_points(&pts, what)?;
+    Ok(pts)
+}
+
+fn check_points(pts: &[[f32; 3]], what: &str) -> Result<()> {
+    if pts.len() < MIN_POINTS || pts.len() > MAX_POINTS {
         bail!(
             "{what}: {} points, the network takes {MIN_POINTS}..={MAX_POINTS}",
-            dims[0]
+            pts.len()
         );
     }
-    let pts = tensor_points(t)?;
     if let Some(i) = pts.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
         bail!("{what}: point {i} is not finite");
     }
-    Ok(pts)
+    Ok(())
 }
 
 impl SceneFlowNet {
@@ -768,12 +773,37 @@ impl SceneFlowNet {
         iterations: usize,
         mode: Mode,
     ) -> Result<(Vec<Tensor>, Tensor)> {
+        let src_pts = check_cloud(src, "source cloud")?;
+        let tgt_pts = check_cloud(tgt, "target cloud")?;
+        self.run(&src_pts, &tgt_pts, iterations, mode)
+    }
+
+    /// [`Self::forward`] on point slices (the daemon's request buffers), without building input
+    /// tensors first.
+    pub fn forward_points(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+        mode: Mode,
+    ) -> Result<Vec<Tensor>> {
+        check_points(src, "source cloud")?;
+        check_points(tgt, "target cloud")?;
+        Ok(self.run(src, tgt, iterations, mode)?.0)
+    }
+
+    /// Predictions and the matched flow at every source point, for checked clouds.
+    fn run(
+        &self,
+        src_pts: &[[f32; 3]],
+        tgt_pts: &[[f32; 3]],
+        iterations: usize,
+        mode: Mode,
+    ) -> Result<(Vec<Tensor>, Tensor)> {
         if iterations > MAX_ITERATIONS {
             bail!("iterations: {iterations} requested, at most {MAX_ITERATIONS}");
         }
-        let src_pts = check_cloud(src, "source cloud")?;
-        let tgt_pts = check_cloud(tgt, "target cloud")?;
-        let s = self.prepare(&src_pts, &tgt_pts, mode)?;
+        let s = self.prepare(src_pts, tgt_pts, mode)?;
         let (flow0, st, matched) = self.initial_flow_and_matching(&s, mode, iterations > 0)?;
         let mut out = vec![flow0];
         if let Some(mut st) = st {

@@ -109,9 +109,11 @@ impl Estimator for RcpEstimator {
         out: &mut [[f32; 3]],
     ) -> Result<Estimate, EstimatorError> {
         check_sizes(source, target)?;
-        let (flow, model) = timed(|| self.flow.flow(source, target, iterations as usize));
-        let flow = flow.map_err(|e| EstimatorError(e.to_string()))?;
-        out.copy_from_slice(&flow);
+        let (flow, model) = timed(|| {
+            self.flow
+                .flow_into(source, target, iterations as usize, out)
+        });
+        flow.map_err(|e| EstimatorError(e.to_string()))?;
         Ok(Estimate {
             transform: None,
             iterations: iterations as u32,
