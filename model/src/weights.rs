@@ -107,8 +107,8 @@ pub const TRAINING_INIT_EPSILON: f64 = -2.659_260_036; // ln(0.07)
 /// at zero, so that the refinement and each iteration begin as the identity instead of adding
 /// a random flow of about half a metre, and the sharper matching temperature
 /// [`TRAINING_INIT_EPSILON`]. Measured on one things-like pair (2048 points, 1 iteration,
-/// 40 steps): last-prediction L1 0.32 with the plain init, 0.25 with these two changes, 0.03 with
-/// them and the matched flow gated off (the zero-flow L1 is 0.19).
+/// 40 steps; the command is in the README, "The RCP network"): last-prediction L1 0.34 from the
+/// released start, 0.03 from this one with `RcpConfig::gated_matching` (zero flow: 0.19).
 pub fn training_init(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
     seeded_init(varmap, seed)?;
     let data = varmap.data().lock().unwrap();
