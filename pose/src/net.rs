@@ -55,12 +55,34 @@ impl Default for PoseConfig {
     }
 }
 
+/// A flow at some of the source's points, both `[n, 3]`.
+#[derive(Clone, Debug)]
+pub struct FlowAtPoints {
+    pub points: Tensor,
+    pub flow: Tensor,
+}
+
+impl PoseConfig {
+    /// The start of new training runs: gated matching (the matched flow enters through a
+    /// learned gate that starts at 0) with the flow network's training initialisation, see
+    /// [`crate::weights::new_trainable`]. [`PoseConfig::default`] is the released-style start.
+    pub fn training_start() -> Self {
+        let mut cfg = Self::default();
+        cfg.blocks.gated_matching = true;
+        cfg
+    }
+}
+
 /// Poses after every stage: index 0 = initial pose, then one per iteration.
 #[derive(Clone, Debug)]
 pub struct PoseOutput {
     pub poses: Vec<PoseTensors>,
     /// the auxiliary (Kabsch) pose of each iteration, before the residual
     pub auxiliary: Vec<PoseTensors>,
+    /// what the feature matching alone says, at the 1/32 level (before any gate)
+    pub matched: FlowAtPoints,
+    /// the initial flow at the internal level, whose Kabsch fit is the initial pose
+    pub initial_flow: FlowAtPoints,
 }
 
 #[derive(Clone, Debug)]
@@ -199,10 +221,18 @@ impl RcpPoseNet {
         let sx = SourceContext::new(&sp, dt)?;
         let f_src = self.feature_extraction.forward(&sp.levels, mode)?;
         let f_tgt = self.feature_extraction.forward(&tp.levels, mode)?;
-        let (_, flow_lr, _) = self
+        let (_, flow_lr, matched) = self
             .feature_matching
             .forward(&sp, &tp, &sx, &f_src, &f_tgt, mode)?;
         let l = &sp.levels;
+        let matched = FlowAtPoints {
+            points: sp.t32.clone(),
+            flow: matched,
+        };
+        let initial_flow = FlowAtPoints {
+            points: l.t4.clone(),
+            flow: flow_lr.clone(),
+        };
         let n4 = l.p4.len();
         let uniform = Tensor::ones((n4, 1), dt, &Device::Cpu)?;
         let prior = (self.init_prior_logit.exp()? + 1.0)?.log()?; // softplus, 0.69 at start
@@ -211,7 +241,12 @@ impl RcpPoseNet {
         let mut poses = vec![initial];
         let mut auxiliary = Vec::new();
         if iterations == 0 {
-            return Ok(PoseOutput { poses, auxiliary });
+            return Ok(PoseOutput {
+                poses,
+                auxiliary,
+                matched,
+                initial_flow,
+            });
         }
         let mut hidden = self.gru.hidden_init(&l.t4, &f_src, &sx, mode)?;
         let ctx = self
@@ -241,7 +276,12 @@ impl RcpPoseNet {
             poses.push(dz.compose(&z)?);
             auxiliary.push(z);
         }
-        Ok(PoseOutput { poses, auxiliary })
+        Ok(PoseOutput {
+            poses,
+            auxiliary,
+            matched,
+            initial_flow,
+        })
     }
 
     /// Convenience for tests and tools: the cloud as a tensor of this network's dtype.
@@ -265,6 +305,17 @@ pub fn pose_losses(src: &Tensor, out: &PoseOutput, truth: &PoseTensors) -> Resul
                 .mean_all()
         })
         .collect()
+}
+
+/// Mean distance between the points moved by a flow and by the true pose: the direct
+/// correspondence loss that teaches the features to match before any Kabsch fit.
+pub fn flow_loss(f: &FlowAtPoints, truth: &PoseTensors) -> Result<Tensor> {
+    ((&f.points + &f.flow)? - truth.apply(&f.points)?)?
+        .sqr()?
+        .sum(D::Minus1)?
+        .affine(1.0, 1e-12)?
+        .sqrt()?
+        .mean_all()
 }
 
 /// The ground truth as tensors.

@@ -2,7 +2,7 @@
 //! tests.
 
 use crate::metrics::{PairErrors, Summary, pair_errors, summarise};
-use crate::net::{PoseConfig, RcpPoseNet, pose_losses, truth_tensors};
+use crate::net::{PoseConfig, RcpPoseNet, flow_loss, pose_losses, truth_tensors};
 use crate::optim::{AdamW, AdamWConfig};
 use crate::weights::{
     PoseError, load_trainable, new_trainable, read_file, read_pose_weights, save_pose_weights,
@@ -22,7 +22,14 @@ pub struct Trainer {
     pub net: RcpPoseNet,
     pub varmap: VarMap,
     pub opt: AdamW,
+    /// Weight of the correspondence loss ([`flow_loss`] of the matched flow at the 1/32 level
+    /// plus that of the initial flow at the internal level) added to the pose losses. Stored in
+    /// the checkpoint's metadata (`matching_weight`; absent = 0, the runs before it existed).
+    pub matching_weight: f64,
 }
+
+/// Metadata key of [`Trainer::matching_weight`] in checkpoints.
+pub const MATCHING_WEIGHT_KEY: &str = "matching_weight";
 
 /// What one step did.
 #[derive(Clone, Debug)]
@@ -32,6 +39,8 @@ pub struct StepOutcome {
     /// loss of the last prediction alone (mean distance of the moved source, units)
     pub last: f64,
     pub grad_norm: f64,
+    /// the correspondence loss (unweighted; 0 when its weight is 0)
+    pub matching: f64,
 }
 
 pub fn transform_of(pair: &PosePair) -> Result<RigidTransform, PoseError> {
@@ -43,10 +52,25 @@ pub fn transform_of(pair: &PosePair) -> Result<RigidTransform, PoseError> {
 }
 
 impl Trainer {
-    pub fn new(cfg: &PoseConfig, seed: u64, adam: AdamWConfig) -> Result<Self, PoseError> {
+    pub fn new(
+        cfg: &PoseConfig,
+        seed: u64,
+        adam: AdamWConfig,
+        matching_weight: f64,
+    ) -> Result<Self, PoseError> {
+        if !(matching_weight.is_finite() && matching_weight >= 0.0) {
+            return Err(PoseError::Input(format!(
+                "matching weight {matching_weight}: must be finite and >= 0"
+            )));
+        }
         let (net, varmap) = new_trainable(cfg, seed, DType::F32)?;
         let opt = AdamW::new(&varmap, adam)?;
-        Ok(Self { net, varmap, opt })
+        Ok(Self {
+            net,
+            varmap,
+            opt,
+            matching_weight,
+        })
     }
 
     /// From a checkpoint written by [`Trainer::save_checkpoint`] (or plain weights: fresh
@@ -66,7 +90,23 @@ impl Trainer {
                 })?;
             opt.load_state(&w.others, step)?;
         }
-        Ok(Self { net, varmap, opt })
+        let matching_weight = match w.metadata.get(MATCHING_WEIGHT_KEY) {
+            None => 0.0,
+            Some(v) => v
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite() && *x >= 0.0)
+                .ok_or_else(|| PoseError::Metadata {
+                    key: MATCHING_WEIGHT_KEY.into(),
+                    problem: format!("`{v}` is not a finite number >= 0"),
+                })?,
+        };
+        Ok(Self {
+            net,
+            varmap,
+            opt,
+            matching_weight,
+        })
     }
 
     pub fn step_count(&self) -> u64 {
@@ -90,6 +130,7 @@ impl Trainer {
         }
         let mut md = extra.clone();
         md.insert("step".into(), self.step_count().to_string());
+        md.insert(MATCHING_WEIGHT_KEY.into(), self.matching_weight.to_string());
         save_tensors(t, self.net.config(), path, &md)
     }
 
@@ -122,7 +163,14 @@ impl Trainer {
         let src = self.net.points(&pair.src)?;
         let truth = truth_tensors(&m, DType::F32)?;
         let losses = pose_losses(&src, &out, &truth)?;
-        let total = Tensor::stack(&losses, 0)?.sum_all()?;
+        let mut total = Tensor::stack(&losses, 0)?.sum_all()?;
+        let mut matching_loss = 0.0;
+        if self.matching_weight > 0.0 {
+            let matching =
+                (flow_loss(&out.matched, &truth)? + flow_loss(&out.initial_flow, &truth)?)?;
+            matching_loss = matching.to_scalar::<f32>()? as f64;
+            total = (total + matching.affine(self.matching_weight, 0.0)?)?;
+        }
         let loss = total.to_scalar::<f32>()? as f64;
         let last = losses.last().expect("a loss").to_scalar::<f32>()? as f64;
         if !loss.is_finite() {
@@ -134,6 +182,7 @@ impl Trainer {
             loss,
             last,
             grad_norm,
+            matching: matching_loss,
         })
     }
 }
@@ -179,7 +228,7 @@ mod tests {
 
     #[test]
     fn loss_falls_on_a_tiny_problem() {
-        let mut tr = Trainer::new(&PoseConfig::default(), 1, AdamWConfig::default()).unwrap();
+        let mut tr = Trainer::new(&PoseConfig::default(), 1, AdamWConfig::default(), 0.0).unwrap();
         let pair = tiny_pair();
         let first = tr.step(&pair, 1, 1e-3, Some(10.0)).unwrap();
         assert!(first.grad_norm > 0.0);
@@ -193,6 +242,75 @@ mod tests {
             first.loss,
             last.loss
         );
+    }
+
+    #[test]
+    fn training_start_with_the_correspondence_loss_learns() {
+        let cfg = PoseConfig::training_start();
+        let mut tr = Trainer::new(&cfg, 1, AdamWConfig::default(), 0.3).unwrap();
+        let pair = tiny_pair();
+        let truth = truth_tensors(&pair.transform.unwrap(), DType::F32).unwrap();
+        let matched = |tr: &Trainer| -> f32 {
+            let out = tr
+                .net
+                .forward(&pair.src, &pair.tgt, 0, Mode::Train)
+                .unwrap();
+            flow_loss(&out.matched, &truth)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let before = matched(&tr);
+        let first = tr.step(&pair, 1, 1e-3, Some(10.0)).unwrap();
+        let mut last = first.clone();
+        for _ in 0..9 {
+            last = tr.step(&pair, 1, 1e-3, Some(10.0)).unwrap();
+        }
+        let after = matched(&tr);
+        assert!(
+            last.loss < 0.8 * first.loss,
+            "loss {} -> {}",
+            first.loss,
+            last.loss
+        );
+        assert!(after < before, "matched-flow error {before} -> {after}");
+    }
+
+    #[test]
+    fn flow_loss_is_zero_for_the_true_flow_and_the_distance_otherwise() {
+        let pair = tiny_pair();
+        let truth = truth_tensors(&pair.transform.unwrap(), DType::F32).unwrap();
+        let points = Tensor::from_vec(
+            vec![0.1f32, 0.2, 0.3, -0.4, 0.0, 0.5],
+            (2, 3),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        let exact = crate::net::FlowAtPoints {
+            flow: (truth.apply(&points).unwrap() - &points).unwrap(),
+            points: points.clone(),
+        };
+        let zero = flow_loss(&exact, &truth)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(zero < 1e-5, "{zero}");
+        // off by (0.3, 0.4, 0) at both points: mean distance 0.5
+        let off = Tensor::from_vec(
+            vec![0.3f32, 0.4, 0.0, 0.3, 0.4, 0.0],
+            (2, 3),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        let shifted = crate::net::FlowAtPoints {
+            flow: (&exact.flow + off).unwrap(),
+            points,
+        };
+        let d = flow_loss(&shifted, &truth)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((d - 0.5).abs() < 1e-5, "{d}");
     }
 
     #[test]
@@ -221,13 +339,22 @@ mod tests {
 
     #[test]
     fn checkpoint_resume_continues_the_step() {
-        let mut tr = Trainer::new(&PoseConfig::default(), 2, AdamWConfig::default()).unwrap();
+        let mut tr = Trainer::new(
+            &PoseConfig::training_start(),
+            2,
+            AdamWConfig::default(),
+            0.3,
+        )
+        .unwrap();
         tr.step(&tiny_pair(), 0, 1e-3, None).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("ck.safetensors");
         tr.save_checkpoint(&path, &HashMap::new()).unwrap();
         let back = Trainer::resume(&path, AdamWConfig::default()).unwrap();
         assert_eq!(back.step_count(), 1);
+        assert_eq!(back.matching_weight, 0.3);
+        assert!(back.net.config().blocks.gated_matching);
+        assert!(Trainer::new(&PoseConfig::default(), 2, AdamWConfig::default(), -1.0).is_err());
         let a = varmap_tensors(&tr.varmap);
         let b: HashMap<String, Tensor> = varmap_tensors(&back.varmap).into_iter().collect();
         for (n, t) in a {

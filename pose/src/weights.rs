@@ -268,7 +268,10 @@ pub fn load_trainable(w: &PoseWeights, dtype: DType) -> Result<(RcpPoseNet, VarM
 }
 
 /// A fresh trainable network, seeded, with the residual head's last layer at zero (so the
-/// first poses are exactly the auxiliary Kabsch poses).
+/// first poses are exactly the auxiliary Kabsch poses). With `gated_matching` (the training
+/// start of [`PoseConfig::training_start`]) the shared blocks start as the flow network's
+/// training start (`rcp_model::training_init`: flow-head last layers at zero, matching
+/// temperature 0.1); without it, as the released code's seeded initialisation.
 pub fn new_trainable(
     cfg: &PoseConfig,
     seed: u64,
@@ -276,7 +279,11 @@ pub fn new_trainable(
 ) -> Result<(RcpPoseNet, VarMap), PoseError> {
     let varmap = VarMap::new();
     let net = RcpPoseNet::new(VarBuilder::from_varmap(&varmap, dtype, &Device::Cpu), cfg)?;
-    rcp_model::seeded_init(&varmap, seed)?;
+    if cfg.blocks.gated_matching {
+        rcp_model::training_init(&varmap, seed)?;
+    } else {
+        rcp_model::seeded_init(&varmap, seed)?;
+    }
     {
         let data = varmap.data().lock().expect("VarMap mutex");
         for (name, var) in data.iter() {

@@ -60,6 +60,19 @@ struct Args {
     /// Internal resolution divisor of a new run (4: 1/4 of the input points, 2: 1/2)
     #[arg(long, default_value_t = 4)]
     internal_divisor: usize,
+    /// Iterations of the validation runs (default: --iterations)
+    #[arg(long)]
+    val_iterations: Option<usize>,
+    /// New runs: weight of the correspondence loss (matched flow at the 1/32 level and initial
+    /// flow at the internal level, mean distance to where the true pose sends the points)
+    /// added to the pose losses [default: 0.3]. Stored in the checkpoint.
+    #[arg(long)]
+    matching_weight: Option<f64>,
+    /// New runs: start as the first runs did (released code's seeded initialisation, no
+    /// matching gate) instead of the training start (gated matching, flow heads' last layers at
+    /// zero, matching temperature 0.1)
+    #[arg(long)]
+    released_start: bool,
     /// Also write weights only (no optimiser state) here at every checkpoint
     #[arg(long)]
     export: Option<PathBuf>,
@@ -87,6 +100,18 @@ fn main() -> Result<()> {
             rcp_model::MAX_ITERATIONS
         );
     }
+    let val_iterations = args.val_iterations.unwrap_or(args.iterations);
+    if val_iterations > rcp_model::MAX_ITERATIONS {
+        bail!(
+            "--val-iterations {val_iterations} exceeds {}",
+            rcp_model::MAX_ITERATIONS
+        );
+    }
+    if args.resume && (args.matching_weight.is_some() || args.released_start) {
+        bail!(
+            "--matching-weight and --released-start set how a run starts and are stored in its checkpoint; they cannot change with --resume"
+        );
+    }
     let dir = args.runs.join(format!("pose-{}", args.name));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let ck = dir.join("checkpoint.safetensors");
@@ -103,11 +128,16 @@ fn main() -> Result<()> {
                 ck.display()
             );
         }
+        let start = if args.released_start {
+            PoseConfig::default()
+        } else {
+            PoseConfig::training_start()
+        };
         let cfg = PoseConfig {
             internal_divisor: args.internal_divisor,
-            ..PoseConfig::default()
+            ..start
         };
-        Trainer::new(&cfg, args.seed, adam)?
+        Trainer::new(&cfg, args.seed, adam, args.matching_weight.unwrap_or(0.3))?
     };
     let file = std::fs::OpenOptions::new()
         .create(true)
@@ -134,7 +164,9 @@ fn main() -> Result<()> {
     let mut log = Log { file, bar };
     let start = tr.step_count();
     log.line(&format!(
-        "start step {start} args {args:?} threads rayon={:?} candle={:?}",
+        "start step {start} args {args:?} matching_weight {} gated_matching {} threads rayon={:?} candle={:?}",
+        tr.matching_weight,
+        tr.net.config().blocks.gated_matching,
         std::env::var("RAYON_NUM_THREADS").ok(),
         std::env::var("CANDLE_NUM_THREADS").ok()
     ));
@@ -183,10 +215,11 @@ fn main() -> Result<()> {
                 if (step + 1) % 10 == 0 {
                     let _ = writeln!(
                         log.file,
-                        "step {} loss {:.5} last {:.5} grad_norm {:.3} lr {lr:.2e} step_s {:.2}",
+                        "step {} loss {:.5} last {:.5} matching {:.5} grad_norm {:.3} lr {lr:.2e} step_s {:.2}",
                         step + 1,
                         o.loss,
                         o.last,
+                        o.matching,
                         o.grad_norm,
                         ts.elapsed().as_secs_f64()
                     );
@@ -203,7 +236,7 @@ fn main() -> Result<()> {
         let s = tr.step_count();
         if s % args.val_every == 0 {
             let tv = Instant::now();
-            let (sum, _) = validate(&tr.net, args.iterations, args.val_count, 0)?;
+            let (sum, _) = validate(&tr.net, val_iterations, args.val_count, 0)?;
             let n = n_avg.max(1) as f64;
             writeln!(
                 curve,
