@@ -1,6 +1,7 @@
 //! Point-cloud geometry shared by the network, the classical estimator and the tools:
-//! farthest-point sampling, k-nearest neighbours (kiddo), 3-NN inverse-distance interpolation,
-//! weighted Kabsch and rigid point-to-point ICP.
+//! farthest-point sampling, k-nearest neighbours (kiddo's k-d tree and a voxel grid, both exact)
+//! with within-radius queries, 3-NN inverse-distance interpolation, weighted Kabsch and rigid
+//! point-to-point ICP.
 //!
 //! Everything here is plain Rust on `[f32; 3]` points and deterministic for a given input.
 
@@ -13,8 +14,11 @@ mod transform;
 pub use icp::{IcpParams, IcpResult, icp, icp_with_index};
 pub use kabsch::kabsch;
 pub use nalgebra;
-pub use neighbours::{KnnIndex, interpolate, three_nn_weights};
-pub use sampling::farthest_point_sampling;
+pub use neighbours::{
+    GridIndex, InverseDistance, KnnIndex, NearestNeighbours, clamp_to_radius, interpolate,
+    knn_brute_force, prefix, three_nn_weights, three_nn_weights_with,
+};
+pub use sampling::{canonical_start, farthest_point_sampling, gather_points};
 pub use transform::RigidTransform;
 
 /// Why a geometric computation could not produce an answer.

@@ -1,47 +1,122 @@
 use crate::squared_distance;
 
+/// Index of the lexicographically smallest point (x, then y, then z; ties: lowest index).
+///
+/// Farthest-point sampling starts here rather than at index 0 so that the sampled subset does not
+/// depend on the order of the input points: shuffling a cloud gives the same sample.
+pub fn canonical_start(points: &[[f32; 3]]) -> usize {
+    let mut best = 0;
+    for (i, p) in points.iter().enumerate().skip(1) {
+        let b = points[best];
+        if (p[0], p[1], p[2]) < (b[0], b[1], b[2]) {
+            best = i;
+        }
+    }
+    best
+}
+
 /// Farthest-point sampling: `m` indices into `points`, the first being `start`, each next one the
 /// point farthest from all chosen so far (ties go to the lowest index, so the order is
 /// deterministic). Returns all indices in FPS order when `m >= points.len()`.
 pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize, start: usize) -> Vec<u32> {
     let n = points.len();
-    if n == 0 || m == 0 {
+    let m = m.min(n);
+    if m == 0 {
         return Vec::new();
     }
-    let m = m.min(n);
     let mut chosen = Vec::with_capacity(m);
+    // squared distance of every point to the nearest chosen one
     let mut nearest = vec![f32::INFINITY; n];
-    let mut current = start.min(n - 1);
-    for _ in 0..m {
-        chosen.push(current as u32);
-        let c = points[current];
-        let mut best = 0usize;
-        let mut best_d = -1.0f32;
+    let mut last = start.min(n - 1);
+    chosen.push(last as u32);
+    for _ in 1..m {
+        let c = points[last];
+        let mut best = -1.0f32;
+        let mut best_i = 0usize;
         for (i, (p, d)) in points.iter().zip(nearest.iter_mut()).enumerate() {
-            let dist = squared_distance(*p, c);
-            if dist < *d {
-                *d = dist;
-            }
-            if *d > best_d {
-                best_d = *d;
-                best = i;
+            let nd = squared_distance(*p, c).min(*d);
+            *d = nd;
+            if nd > best {
+                best = nd;
+                best_i = i;
             }
         }
-        current = best;
+        last = best_i;
+        chosen.push(last as u32);
     }
     chosen
+}
+
+/// Gathers `points[idx]`.
+pub fn gather_points(points: &[[f32; 3]], idx: &[u32]) -> Vec<[f32; 3]> {
+    idx.iter().map(|&i| points[i as usize]).collect()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// The definition, written out: recompute every distance to the chosen set each step.
+    fn fps_by_definition(points: &[[f32; 3]], m: usize, start: usize) -> Vec<u32> {
+        let mut chosen = vec![start as u32];
+        while chosen.len() < m.min(points.len()) {
+            let mut best = (-1.0f32, 0u32);
+            for (i, p) in points.iter().enumerate() {
+                let d = chosen
+                    .iter()
+                    .map(|&c| squared_distance(*p, points[c as usize]))
+                    .fold(f32::INFINITY, f32::min);
+                if d > best.0 {
+                    best = (d, i as u32);
+                }
+            }
+            chosen.push(best.1);
+        }
+        chosen
+    }
 
     #[test]
     fn picks_extremes_in_order() {
         // On a line 0,1,2,...,10 starting at 0: farthest is 10, then 5, then 2 (ties -> lowest).
         let pts: Vec<[f32; 3]> = (0..=10).map(|i| [i as f32, 0.0, 0.0]).collect();
-        let idx = farthest_point_sampling(&pts, 4, 0);
-        assert_eq!(idx, vec![0, 10, 5, 2]);
+        assert_eq!(farthest_point_sampling(&pts, 4, 0), vec![0, 10, 5, 2]);
+    }
+
+    #[test]
+    fn hand_computed_square() {
+        let pts = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.0, 2.0, 0.0],
+            [1.0, 2.0, 0.0],
+            [0.5, 1.0, 0.0],
+        ];
+        // from 0: farthest is 3 (sqrt 5); then min-dist: 1 -> 1, 2 -> 1, 4 -> 1.25
+        assert_eq!(farthest_point_sampling(&pts, 3, 0), vec![0, 3, 4]);
+        assert_eq!(canonical_start(&pts), 0);
+    }
+
+    #[test]
+    fn matches_the_definition_with_ties() {
+        let mut r = ChaCha8Rng::seed_from_u64(7);
+        // a coarse lattice has many equal distances
+        let pts: Vec<[f32; 3]> = (0..400)
+            .map(|_| {
+                [
+                    r.random_range(0..6) as f32,
+                    r.random_range(0..4) as f32,
+                    r.random_range(0..6) as f32,
+                ]
+            })
+            .collect();
+        for (m, start) in [(40, 0), (100, 17), (400, canonical_start(&pts))] {
+            assert_eq!(
+                farthest_point_sampling(&pts, m, start),
+                fps_by_definition(&pts, m, start)
+            );
+        }
     }
 
     #[test]
@@ -52,5 +127,19 @@ mod tests {
         idx.sort();
         assert_eq!(idx, (0..7).collect::<Vec<u32>>());
         assert!(farthest_point_sampling(&[], 5, 0).is_empty());
+        assert!(farthest_point_sampling(&pts, 0, 0).is_empty());
+    }
+
+    #[test]
+    fn canonical_start_is_order_independent() {
+        let mut r = ChaCha8Rng::seed_from_u64(1);
+        let pts: Vec<[f32; 3]> = (0..500)
+            .map(|_| [r.random_range(-5.0..5.0), r.random_range(-1.0..1.0), 0.0])
+            .collect();
+        let s = canonical_start(&pts);
+        let mut rev = pts.clone();
+        rev.reverse();
+        assert_eq!(pts[s], rev[canonical_start(&rev)]);
+        assert_eq!(gather_points(&pts, &[s as u32, 0]), vec![pts[s], pts[0]]);
     }
 }
