@@ -245,3 +245,52 @@ fn flow_command_line_without_subcommand_still_works() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--data DIR or --sim things|lidar"));
 }
+
+#[test]
+fn sinkhorn_override_is_applied_and_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = repo_file("weights/rcp-flow.safetensors");
+    let run = |extra: &[&str]| -> Value {
+        let json = dir.path().join("flow.json");
+        let mut args = vec![
+            "--sim",
+            "things",
+            "--count",
+            "1",
+            "--points",
+            "512",
+            "--iters",
+            "0",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let out = rcp_eval(dir.path(), &args);
+        assert_ok(&out);
+        read_json(&json)
+    };
+    let epe = |doc: &Value| metric(&doc["summary"]["model"], "epe3d");
+    let plain = run(&[]);
+    // gamma 0 makes the Sinkhorn exponent 0: the iterations leave the kernel unchanged
+    let no_op = run(&["--sinkhorn-iterations", "3", "--sinkhorn-gamma", "0"]);
+    assert_eq!(epe(&plain), epe(&no_op));
+    assert_eq!(no_op["sinkhorn_iterations"], 3);
+    let balanced = run(&["--sinkhorn-iterations", "3", "--sinkhorn-gamma", "1"]);
+    assert_ne!(epe(&plain), epe(&balanced));
+    assert_eq!(balanced["sinkhorn_gamma"], 1.0);
+    let out = rcp_eval(
+        dir.path(),
+        &[
+            "--sim",
+            "things",
+            "--sinkhorn-iterations",
+            "1",
+            "--sinkhorn-gamma",
+            "-1",
+        ],
+    );
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--sinkhorn-gamma -1"));
+}

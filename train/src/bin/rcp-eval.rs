@@ -87,6 +87,16 @@ struct Args {
     /// One PLY per pair: the source moved by the predicted flow, coloured by error.
     #[arg(long)]
     ply: Option<PathBuf>,
+    /// Override the weights' Sinkhorn iteration count of the feature matching (the released
+    /// code and the shipped weights: 0, the kernel only row-normalised). For choosing the
+    /// default by validation.
+    #[arg(long)]
+    sinkhorn_iterations: Option<usize>,
+    /// Override the learned mass regularisation `feature_matching.gamma` (Sinkhorn exponent
+    /// gamma / (gamma + eps); weights trained without Sinkhorn hold 0, which makes the
+    /// iterations a no-op). Needs --sinkhorn-iterations.
+    #[arg(long, requires = "sinkhorn_iterations", allow_hyphen_values = true)]
+    sinkhorn_gamma: Option<f64>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -98,6 +108,41 @@ fn main() -> anyhow::Result<()> {
         }
         None => eval_flow(cli.flow),
     }
+}
+
+/// The network of checked weights, with the Sinkhorn settings optionally overridden.
+fn network(
+    mut w: rcp_model::weights::CheckedWeights,
+    sinkhorn_iterations: Option<usize>,
+    sinkhorn_gamma: Option<f64>,
+) -> anyhow::Result<rcp_model::SceneFlowNet> {
+    if let Some(n) = sinkhorn_iterations {
+        w.config.sinkhorn_iterations = n;
+    }
+    if let Some(g) = sinkhorn_gamma {
+        if !g.is_finite() || g < 0.0 {
+            bail!("--sinkhorn-gamma {g}: must be finite and >= 0");
+        }
+        let name = "feature_matching.gamma";
+        let t = w
+            .tensors
+            .get(name)
+            .with_context(|| format!("weights have no `{name}`"))?;
+        let replaced = (t.ones_like()? * g)?;
+        w.tensors.insert(name.into(), replaced);
+    }
+    if sinkhorn_iterations.is_some() {
+        eprintln!(
+            "feature matching: {} Sinkhorn iterations (overridden), gamma {}",
+            w.config.sinkhorn_iterations,
+            match sinkhorn_gamma {
+                Some(g) => format!("{g} (overridden)"),
+                None => "from the weights".into(),
+            }
+        );
+    }
+    let vb = candle_nn::VarBuilder::from_tensors(w.tensors, DType::F32, &candle_core::Device::Cpu);
+    Ok(rcp_model::SceneFlowNet::new(vb, &w.config)?)
 }
 
 fn eval_flow(a: Args) -> anyhow::Result<()> {
@@ -134,9 +179,13 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
     let weights = a.weights.clone().unwrap_or_else(default_weights);
     let bytes =
         std::fs::read(&weights).with_context(|| format!("reading {}", weights.display()))?;
-    let (net, _varmap, _cfg) = rcp_model::load_scene_flow_bytes(&bytes, DType::F32)
+    let checked = rcp_model::weights::check_weights(&bytes)
         .with_context(|| format!("loading weights {}", weights.display()))?;
-    let from_input = rcp_model::weights::check_weights(&bytes)?.norm_from_input()?;
+    let from_input = checked.norm_from_input()?;
+    let sinkhorn_iterations = a
+        .sinkhorn_iterations
+        .unwrap_or(checked.config.sinkhorn_iterations);
+    let net = network(checked, a.sinkhorn_iterations, a.sinkhorn_gamma)?;
     if a.bn_batch_stats && a.bn_running_stats {
         bail!("--bn-batch-stats and --bn-running-stats exclude each other");
     }
@@ -201,6 +250,8 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
         let doc = serde_json::json!({
             "title": title,
             "batch_norm": if batch_stats { "input" } else { "running" },
+            "sinkhorn_iterations": sinkhorn_iterations,
+            "sinkhorn_gamma": a.sinkhorn_gamma,
             "weights": weights.display().to_string(),
             "summary": summary,
             "pairs": results,
