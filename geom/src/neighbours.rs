@@ -131,8 +131,13 @@ impl NearestNeighbours for KnnIndex {
 /// A uniform voxel grid over one cloud for exact k-nearest-neighbour queries, ties broken by the
 /// lower index (the same rows as [`knn_brute_force`], bit for bit).
 ///
-/// The network's kNN queries use it: its ties go to the lower index, the order the shipped
-/// weights were trained with.
+/// Why the network's kNN queries use it rather than [`KnnIndex`]: it is faster on the network's
+/// shapes, most at k = 32 (its set_conv groupings), and its ties go to the lower index, the order
+/// the shipped weights were trained with. Build + query medians, one thread, simulated LiDAR
+/// sweep, queries = the next farthest-point level (`benches/benches/neighbours.rs`, 2-core Xeon
+/// VM under load from two training runs): kiddo / grid = 1.17 (8192 known, k = 32), 1.22 (2048,
+/// k = 32), 1.29 (1024, k = 32), 0.91 to 1.46 at k = 16, 4, 3; only at 8192 points with k <= 4
+/// is kiddo ahead (0.96 to 0.98).
 ///
 /// Cells are sized for about 2 points each; a query scans rings of cells outwards until the k-th
 /// distance found is certainly smaller than anything in the next ring.
