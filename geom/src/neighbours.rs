@@ -136,8 +136,8 @@ impl NearestNeighbours for KnnIndex {
 /// the shipped weights were trained with. Build + query medians, one thread, simulated LiDAR
 /// sweep, queries = the next farthest-point level (`benches/benches/neighbours.rs`, 2-core Xeon
 /// VM under load from two training runs): kiddo / grid = 1.17 (8192 known, k = 32), 1.22 (2048,
-/// k = 32), 1.29 (1024, k = 32), 0.91 to 1.46 at k = 16, 4, 3; only at 8192 points with k <= 4
-/// is kiddo ahead (0.96 to 0.98).
+/// k = 32), 1.29 (1024, k = 32), 0.91 to 1.46 at k = 16, 4, 3; kiddo is ahead only at 8192
+/// points with k <= 4 (0.96, 0.98) and at 2048 points with k = 16 (0.91).
 ///
 /// Cells are sized for about 2 points each; a query scans rings of cells outwards until the k-th
 /// distance found is certainly smaller than anything in the next ring.
