@@ -76,6 +76,10 @@ struct Args {
     /// Also write weights only (no optimiser state) here at every checkpoint
     #[arg(long)]
     export: Option<PathBuf>,
+    /// Write the weights of the run's last checkpoint (no optimiser state, what rcpd and
+    /// rcp-eval pose read) to this file and exit without training
+    #[arg(long, conflicts_with_all = ["resume", "export"])]
+    export_weights: Option<PathBuf>,
 }
 
 struct Log {
@@ -113,12 +117,19 @@ fn main() -> Result<()> {
         );
     }
     let dir = args.runs.join(format!("pose-{}", args.name));
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let ck = dir.join("checkpoint.safetensors");
     let adam = AdamWConfig {
         weight_decay: args.weight_decay,
         ..AdamWConfig::default()
     };
+    if let Some(out) = &args.export_weights {
+        let tr = Trainer::resume(&ck, adam).with_context(|| format!("loading {}", ck.display()))?;
+        let md = HashMap::from([("run".to_string(), args.name.clone())]);
+        tr.save_weights(out, &md)?;
+        eprintln!("wrote {} (step {})", out.display(), tr.step_count());
+        return Ok(());
+    }
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut tr = if args.resume {
         Trainer::resume(&ck, adam).with_context(|| format!("resuming from {}", ck.display()))?
     } else {
