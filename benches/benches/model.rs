@@ -6,7 +6,6 @@
 
 use candle_core::{DType, Device, Tensor};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use rand::{Rng, SeedableRng};
 use rcp_model::blocks::{Interp, points_tensor};
 use rcp_model::{Mode, RcpConfig, RcpFlowEstimator};
 use std::hint::black_box;
@@ -17,28 +16,10 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 const N: usize = 8192;
 
-/// A street-like scene: ground plane plus a few boxes of points (deterministic).
-fn scene(n: usize, seed: u64) -> Vec<[f32; 3]> {
-    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    (0..n)
-        .map(|i| {
-            if i % 3 == 0 {
-                [r.random_range(-10.0..10.0), -1.5, r.random_range(2.0..30.0)]
-            } else {
-                let c = (i % 7) as f32 * 2.5 - 7.0;
-                [
-                    c + r.random_range(-0.8..0.8),
-                    r.random_range(-1.5..1.0),
-                    8.0 + c + r.random_range(-0.8..0.8),
-                ]
-            }
-        })
-        .collect()
-}
-
+/// Source and target: the model's synthetic street scene, the target shifted.
 fn clouds() -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
-    let src = scene(N, 1);
-    let tgt = scene(N, 2)
+    let src = rcp_model::synthetic::street_scene(N, 1);
+    let tgt = rcp_model::synthetic::street_scene(N, 2)
         .iter()
         .map(|p| [p[0] + 0.3, p[1], p[2] + 0.5])
         .collect();

@@ -7,25 +7,6 @@ use std::time::Instant;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-fn scene(n: usize, seed: u64) -> Vec<[f32; 3]> {
-    use rand::{Rng, SeedableRng};
-    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    (0..n)
-        .map(|i| {
-            if i % 3 == 0 {
-                [r.random_range(-10.0..10.0), -1.5, r.random_range(2.0..30.0)]
-            } else {
-                let c = (i % 7) as f32 * 2.5 - 7.0;
-                [
-                    c + r.random_range(-0.8..0.8),
-                    r.random_range(-1.5..1.0),
-                    8.0 + c + r.random_range(-0.8..0.8),
-                ]
-            }
-        })
-        .collect()
-}
-
 fn main() -> anyhow::Result<()> {
     let args: Vec<usize> = std::env::args()
         .skip(1)
@@ -36,8 +17,8 @@ fn main() -> anyhow::Result<()> {
     let reps = *args.get(2).unwrap_or(&3);
     let est = RcpFlowEstimator::with_seed(1, &RcpConfig::default())?;
     let net = est.net();
-    let src = scene(n, 1);
-    let tgt: Vec<[f32; 3]> = scene(n, 2)
+    let src = rcp_model::synthetic::street_scene(n, 1);
+    let tgt: Vec<[f32; 3]> = rcp_model::synthetic::street_scene(n, 2)
         .iter()
         .map(|p| [p[0] + 0.3, p[1], p[2] + 0.5])
         .collect();

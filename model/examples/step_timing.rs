@@ -4,30 +4,11 @@
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use rand::{Rng, SeedableRng};
 use rcp_model::{Mode, RcpConfig, SceneFlowNet, parameter_count, seeded_init, trainable_vars};
 use std::time::Instant;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
-fn scene(n: usize, seed: u64) -> Vec<[f32; 3]> {
-    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    (0..n)
-        .map(|i| {
-            if i % 3 == 0 {
-                [r.random_range(-10.0..10.0), -1.5, r.random_range(2.0..30.0)]
-            } else {
-                let c = (i % 7) as f32 * 2.5 - 7.0;
-                [
-                    c + r.random_range(-0.8..0.8),
-                    r.random_range(-1.5..1.0),
-                    8.0 + c + r.random_range(-0.8..0.8),
-                ]
-            }
-        })
-        .collect()
-}
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<usize> = std::env::args()
@@ -44,8 +25,8 @@ fn main() -> anyhow::Result<()> {
     )?;
     seeded_init(&varmap, 7)?;
     println!("parameters: {}", parameter_count(&varmap));
-    let src = scene(n, 1);
-    let tgt: Vec<[f32; 3]> = scene(n, 2)
+    let src = rcp_model::synthetic::street_scene(n, 1);
+    let tgt: Vec<[f32; 3]> = rcp_model::synthetic::street_scene(n, 2)
         .iter()
         .map(|p| [p[0] + 0.3, p[1], p[2] + 0.5])
         .collect();

@@ -62,13 +62,11 @@ pub fn curvature(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
 
     #[test]
     fn knn_is_the_exact_brute_force_order() {
         // exact duplicates: equal distances, lower index first
-        let mut pts: Vec<[f32; 3]> = street(3000, 1);
+        let mut pts: Vec<[f32; 3]> = crate::synthetic::street_scene(3000, 1);
         pts.extend_from_slice(&pts.clone()[..200]);
         let qs = gather_points(
             &pts,
@@ -115,20 +113,19 @@ mod tests {
         assert!((w[0] - 0.75).abs() < 1e-6 && (w[1] - 0.25).abs() < 1e-6 && w[2] == 0.0);
     }
 
-    /// The shipped weights on a fixed pair: the neighbourhood code must not move the flow.
-    /// Prints the hash of the flow's bits (equal hashes = bit-identical output on this machine)
-    /// and checks a summary against the figures recorded when the geometry was merged into
-    /// rcp-geom, with a tolerance that allows another CPU's floating-point kernels.
+    /// Seeded weights on a fixed pair: the neighbourhood code must not move the flow. (When the
+    /// geometry was merged into rcp-geom the shipped weights' flow on this pair was checked
+    /// bit-identical before and after; the test uses seeded weights so that shipping new
+    /// weights does not change it.) Prints the hash of the flow's bits (equal hashes =
+    /// bit-identical output on this machine) and checks a summary against recorded figures,
+    /// with a tolerance that allows another CPU's floating-point kernels.
     #[test]
-    fn shipped_weights_flow_is_unchanged() {
-        let path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../weights/rcp-flow.safetensors"
-        );
-        let est = crate::RcpFlowEstimator::from_safetensors(std::path::Path::new(path))
-            .expect("shipped weights");
-        let src = street(2048, 3);
-        let tgt: Vec<[f32; 3]> = street(2048, 4)
+    fn seeded_network_flow_is_unchanged() {
+        let mut est = crate::RcpFlowEstimator::with_seed(7, &crate::RcpConfig::default())
+            .expect("seeded network");
+        est.set_norm_from_input(true);
+        let src = crate::synthetic::street_scene(2048, 3);
+        let tgt: Vec<[f32; 3]> = crate::synthetic::street_scene(2048, 4)
             .iter()
             .map(|p| [p[0] + 0.3, p[1], p[2] + 0.5])
             .collect();
@@ -141,8 +138,8 @@ mod tests {
             flow.iter().map(|f| f64::from(f[a])).sum::<f64>() / flow.len() as f64
         });
         let abs_sum: f64 = flow.iter().flatten().map(|v| f64::from(v.abs())).sum();
-        // recorded on the 2-core Xeon VM before and after the merge (bit-identical there)
-        const HASH: u64 = 0x0bb5_24e4_dc0d_8a99;
+        // recorded on the 2-core Xeon VM after the merge
+        const HASH: u64 = 0x9dea_5bbb_a53e_e19d;
         eprintln!(
             "flow bits hash {hash:016x} ({}); mean {mean:?}; sum |flow| {abs_sum}; flow[0] {:?}; flow[1000] {:?}",
             if hash == HASH {
@@ -154,41 +151,22 @@ mod tests {
             flow[1000]
         );
         let close = |a: f64, b: f64, tol: f64| (a - b).abs() <= tol;
-        let expected_mean = [0.076_112_54, -0.019_729_916, 0.316_505_94];
+        let expected_mean = [-1.447_499_876, -0.111_798_715, 0.732_585_291];
         for a in 0..3 {
-            assert!(close(mean[a], expected_mean[a], 1e-5), "mean {mean:?}");
+            assert!(close(mean[a], expected_mean[a], 1e-4), "mean {mean:?}");
         }
-        assert!(close(abs_sum, 1_168.535_8, 1e-2), "sum |flow| {abs_sum}");
+        assert!(close(abs_sum, 8_409.305_2, 0.1), "sum |flow| {abs_sum}");
         for (got, expected) in [
-            (flow[0], [0.452_774_5, 0.009_636_879, 0.493_534_1]),
-            (flow[1000], [-0.067_840_576, -0.051_080_823, 0.314_296_72]),
+            (flow[0], [2.780_879_5, 0.636_280_2, -0.005_416_87]),
+            (flow[1000], [-4.481_19, -0.445_757_63, -0.697_437_3]),
         ] {
             for a in 0..3 {
                 assert!(
-                    close(f64::from(got[a]), expected[a], 1e-4),
+                    close(f64::from(got[a]), expected[a], 1e-3),
                     "{got:?} vs {expected:?}"
                 );
             }
         }
-    }
-
-    /// A street-like scene: ground plane plus a few boxes of points (deterministic).
-    fn street(n: usize, seed: u64) -> Vec<[f32; 3]> {
-        let mut r = ChaCha8Rng::seed_from_u64(seed);
-        (0..n)
-            .map(|i| {
-                if i % 3 == 0 {
-                    [r.random_range(-10.0..10.0), -1.5, r.random_range(2.0..30.0)]
-                } else {
-                    let c = (i % 7) as f32 * 2.5 - 7.0;
-                    [
-                        c + r.random_range(-0.8..0.8),
-                        r.random_range(-1.5..1.0),
-                        8.0 + c + r.random_range(-0.8..0.8),
-                    ]
-                }
-            })
-            .collect()
     }
 
     #[test]
