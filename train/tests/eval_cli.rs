@@ -175,6 +175,28 @@ fn pose_subcommand_rejects_bad_input_clearly() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("nope.safetensors"));
 }
 
+/// One things-like pair of 512 points at 0 iterations with `extra` flags; the JSON report.
+fn tiny_flow_eval(dir: &Path, weights: &Path, extra: &[&str]) -> Value {
+    let json = dir.join("tiny.json");
+    let mut args = vec![
+        "--sim",
+        "things",
+        "--count",
+        "1",
+        "--points",
+        "512",
+        "--iters",
+        "0",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    assert_ok(&rcp_eval(dir, &args));
+    read_json(&json)
+}
+
 #[test]
 fn flow_command_line_without_subcommand_still_works() {
     let dir = tempfile::tempdir().unwrap();
@@ -219,26 +241,8 @@ fn flow_command_line_without_subcommand_still_works() {
         ("--bn-batch-stats", "input"),
         ("--bn-running-stats", "running"),
     ] {
-        let out = rcp_eval(
-            dir.path(),
-            &[
-                "--sim",
-                "things",
-                "--count",
-                "1",
-                "--points",
-                "512",
-                "--iters",
-                "0",
-                flag,
-                "--weights",
-                weights.to_str().unwrap(),
-                "--json",
-                json.to_str().unwrap(),
-            ],
-        );
-        assert_ok(&out);
-        assert_eq!(read_json(&json)["batch_norm"], expected, "{flag}");
+        let doc = tiny_flow_eval(dir.path(), &weights, &[flag]);
+        assert_eq!(doc["batch_norm"], expected, "{flag}");
     }
     // and without a source it still says what to give
     let out = rcp_eval(dir.path(), &[]);
@@ -250,27 +254,7 @@ fn flow_command_line_without_subcommand_still_works() {
 fn sinkhorn_override_is_applied_and_reported() {
     let dir = tempfile::tempdir().unwrap();
     let weights = repo_file("weights/rcp-flow.safetensors");
-    let run = |extra: &[&str]| -> Value {
-        let json = dir.path().join("flow.json");
-        let mut args = vec![
-            "--sim",
-            "things",
-            "--count",
-            "1",
-            "--points",
-            "512",
-            "--iters",
-            "0",
-            "--weights",
-            weights.to_str().unwrap(),
-            "--json",
-            json.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        let out = rcp_eval(dir.path(), &args);
-        assert_ok(&out);
-        read_json(&json)
-    };
+    let run = |extra: &[&str]| tiny_flow_eval(dir.path(), &weights, extra);
     let epe = |doc: &Value| metric(&doc["summary"]["model"], "epe3d");
     let plain = run(&[]);
     // gamma 0 makes the Sinkhorn exponent 0: the iterations leave the kernel unchanged
