@@ -27,6 +27,7 @@ pub mod fused;
 pub mod neighbors;
 pub mod net;
 pub mod ops;
+pub mod optim;
 pub mod synthetic;
 pub mod weights;
 

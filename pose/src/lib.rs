@@ -4,7 +4,7 @@
 //!   optimisation, GRU) with a differentiable weighted Kabsch ([`kabsch`]) and a residual SE(3)
 //!   head.
 //! - Data: ModelNet40-like pairs from `rcp_sim::generate_pose_pair` (split by shape family).
-//! - [`optim`]: checkpointable AdamW; [`weights`]: safetensors files and checkpoints.
+//! - [`optim`]: rcp-model's checkpointable AdamW; [`weights`]: safetensors files and checkpoints.
 //! - [`eval`]: metrics of the model and of rigid ICP from identity on pair folders or simulated
 //!   pairs; [`estimator::RcpPoseEstimator`] for the daemon.
 

@@ -3,7 +3,7 @@
 
 use crate::metrics::{PairErrors, Summary, pair_errors, summarise};
 use crate::net::{PoseConfig, RcpPoseNet, flow_loss, pose_losses, truth_tensors};
-use crate::optim::{AdamW, AdamWConfig};
+use crate::optim::{AdamW, AdamWConfig, MOMENT_PREFIX};
 use crate::weights::{
     PoseError, load_trainable, new_trainable, read_file, read_pose_weights, save_pose_weights,
     save_tensors, varmap_tensors,
@@ -88,7 +88,7 @@ impl Trainer {
                     key: "step".into(),
                     problem: "missing or not a number in a checkpoint".into(),
                 })?;
-            opt.load_state(&w.others, step)?;
+            opt.load_moments(&w.others, MOMENT_PREFIX, step)?;
         }
         let matching_weight = match w.metadata.get(MATCHING_WEIGHT_KEY) {
             None => 0.0,
@@ -125,7 +125,7 @@ impl Trainer {
         extra: &HashMap<String, String>,
     ) -> Result<(), PoseError> {
         let mut t = varmap_tensors(&self.varmap);
-        for (n, m) in self.opt.state_tensors() {
+        for (n, m) in self.opt.moments(MOMENT_PREFIX) {
             t.push((n, m.to_dtype(DType::BF16)?));
         }
         let mut md = extra.clone();
@@ -177,7 +177,7 @@ impl Trainer {
             return Err(PoseError::Input(format!("non-finite loss {loss}")));
         }
         let grads = total.backward()?;
-        let grad_norm = self.opt.step(&grads, lr, clip)?;
+        let grad_norm = self.opt.step(&grads, lr, clip)?.grad_norm;
         Ok(StepOutcome {
             loss,
             last,

@@ -1,6 +1,7 @@
 //! Training and evaluation of the RCP scene-flow network on CPU.
 //!
-//! * [`optim`]: AdamW whose state is checkpointable; [`schedule`]: step decay and stage presets.
+//! * [`optim`]: rcp-model's checkpointable AdamW and its file; [`schedule`]: step decay and stage
+//!   presets.
 //! * [`loss`]: supervised and self-supervised losses; [`metrics`]: EPE3D, Acc3DS/R, Outliers3D.
 
 pub mod data;
@@ -28,4 +29,18 @@ pub enum TrainError {
         path: std::path::PathBuf,
         source: std::io::Error,
     },
+}
+
+impl From<rcp_model::optim::OptimError> for TrainError {
+    fn from(e: rcp_model::optim::OptimError) -> Self {
+        use rcp_model::optim::OptimError;
+        match e {
+            OptimError::Candle(e) => TrainError::Candle(e),
+            OptimError::Variables(why) => TrainError::Config(why),
+            e @ OptimError::NonFinite { .. } => TrainError::NonFinite(e.to_string()),
+            e @ (OptimError::MissingMoment(_) | OptimError::MomentShape { .. }) => {
+                TrainError::Checkpoint(e.to_string())
+            }
+        }
+    }
 }

@@ -24,7 +24,7 @@ use crate::data::{
 };
 use crate::loss::{LossConfig, SampleGeometry, matching_loss, sample_loss};
 use crate::metrics::{FlowMetrics, MetricsMean, flow_metrics};
-use crate::optim::{AdamW, AdamWConfig};
+use crate::optim::{self, AdamW, AdamWConfig};
 use crate::schedule::StepDecay;
 
 /// Everything that defines a run; stored in every checkpoint so `--resume` needs only the name.
@@ -220,7 +220,7 @@ impl Trainer {
             rcp_model::load_scene_flow(&dir.join("weights.safetensors"), DType::F32)
                 .map_err(model_err)?;
         let mut t = Self::assemble(cfg, net, varmap, model_cfg, run_dir, Some(&state))?;
-        t.opt.load(&dir.join("optimizer.safetensors"))?;
+        optim::load(&mut t.opt, &dir.join("optimizer.safetensors"))?;
         if t.opt.step_count() != state.step {
             return Err(TrainError::Checkpoint(format!(
                 "optimizer state is at step {}, state.json at {}",
@@ -372,7 +372,11 @@ impl Trainer {
         }
         let mut grad_norm = f64::NAN;
         if let (Some(grads), false) = (&acc, skipped) {
-            match self.opt.step(grads, lr, self.cfg.clip_grad_norm) {
+            match self
+                .opt
+                .step(grads, lr, self.cfg.clip_grad_norm)
+                .map_err(TrainError::from)
+            {
                 Ok(report) => grad_norm = report.grad_norm,
                 Err(TrainError::NonFinite(why)) => {
                     eprintln!("step {}: skipped: {why}", self.step);
@@ -581,7 +585,7 @@ impl Trainer {
             &extra,
         )
         .map_err(model_err)?;
-        self.opt.save(&tmp.join("optimizer.safetensors"))?;
+        optim::save(&self.opt, &tmp.join("optimizer.safetensors"))?;
         let state = RunState {
             format: STATE_FORMAT.to_string(),
             step: self.step,
