@@ -45,7 +45,9 @@ pub use weights::{
 #[derive(Clone, Debug, PartialEq)]
 pub struct RcpConfig {
     /// Sinkhorn iterations of the initial feature matching. Default 0, as in the released code
-    /// (the kernel is only row-normalised); not yet re-chosen by validation here.
+    /// (the kernel is only row-normalised), kept after validation: with the shipped weights,
+    /// 1, 3 or 10 iterations (gamma 1 or 0.1) moved the validation EPE3D by less than 2 % on
+    /// average and 10 made things-like scenes 7 % worse (README "Sinkhorn iterations").
     pub sinkhorn_iterations: usize,
     /// Pairs of 1/32-level points farther apart than this (metres) never match. Default 10.
     pub support_radius: f32,
