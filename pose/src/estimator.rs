@@ -8,9 +8,11 @@ use rcp_geom::RigidTransform;
 use rcp_model::Mode;
 use std::path::Path;
 
-/// The pose network with frozen weights (plain tensors, no gradient tracking), Mode::Eval.
+/// The pose network with frozen weights (plain tensors, no gradient tracking). Batch norms use
+/// their running estimates (Mode::Eval) unless [`RcpPoseEstimator::set_norm_from_input`].
 pub struct RcpPoseEstimator {
     net: RcpPoseNet,
+    mode: Mode,
 }
 
 impl RcpPoseEstimator {
@@ -19,6 +21,7 @@ impl RcpPoseEstimator {
         let vb = VarBuilder::from_tensors(w.tensors, DType::F32, &Device::Cpu);
         Ok(Self {
             net: RcpPoseNet::new(vb, &w.config)?,
+            mode: Mode::Eval,
         })
     }
 
@@ -33,11 +36,22 @@ impl RcpPoseEstimator {
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
         Ok(Self {
             net: RcpPoseNet::new(vb, cfg)?,
+            mode: Mode::Eval,
         })
     }
 
     pub fn net(&self) -> &RcpPoseNet {
         &self.net
+    }
+
+    /// Batch norms from each cloud's own statistics (Mode::EvalInputStats, what batch-1
+    /// training sees) instead of the running estimates.
+    pub fn set_norm_from_input(&mut self, on: bool) {
+        self.mode = if on { Mode::EvalInputStats } else { Mode::Eval };
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
     }
 
     /// The motion mapping `src` onto `tgt` after `iterations` iterations (0 = initial pose).
@@ -50,7 +64,7 @@ impl RcpPoseEstimator {
     ) -> Result<RigidTransform, PoseError> {
         let out = self
             .net
-            .forward(src, tgt, iterations, Mode::Eval)
+            .forward(src, tgt, iterations, self.mode)
             .map_err(|e| PoseError::Input(e.to_string()))?;
         out.poses
             .last()
@@ -68,11 +82,36 @@ impl RcpPoseEstimator {
     ) -> Result<Vec<RigidTransform>, PoseError> {
         let out = self
             .net
-            .forward(src, tgt, iterations, Mode::Eval)
+            .forward(src, tgt, iterations, self.mode)
             .map_err(|e| PoseError::Input(e.to_string()))?;
         out.poses
             .iter()
             .map(|p| p.to_rigid().map_err(PoseError::Candle))
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rcp_sim::{ShapeSplit, generate_pose_pair};
+
+    #[test]
+    fn batch_norm_mode_is_switchable_and_used() {
+        let mut est = RcpPoseEstimator::with_seed(4, &PoseConfig::default()).unwrap();
+        let mut p = generate_pose_pair(ShapeSplit::Validation, 3);
+        p.src.truncate(256);
+        p.tgt.truncate(256);
+        assert_eq!(est.mode(), Mode::Eval);
+        let running = est.pose(&p.src, &p.tgt, 1).unwrap();
+        est.set_norm_from_input(true);
+        assert_eq!(est.mode(), Mode::EvalInputStats);
+        let own = est.pose(&p.src, &p.tgt, 1).unwrap();
+        assert_ne!(running.translation, own.translation);
+        est.set_norm_from_input(false);
+        assert_eq!(
+            est.pose(&p.src, &p.tgt, 1).unwrap().translation,
+            running.translation
+        );
     }
 }

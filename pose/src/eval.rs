@@ -224,6 +224,9 @@ pub struct EvalPoseArgs {
     /// Also save the simulated pairs as pair folders here (reusable by other tools)
     #[arg(long)]
     pub save_pairs: Option<PathBuf>,
+    /// Batch norms use each cloud's own statistics instead of the running estimates
+    #[arg(long)]
+    pub bn_batch_stats: bool,
 }
 
 /// Runs a whole evaluation from the command line: loads the weights and the pairs, prints the
@@ -249,8 +252,17 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
             rcp_model::MAX_ITERATIONS
         );
     }
-    let est = RcpPoseEstimator::from_safetensors(&args.weights)
+    let mut est = RcpPoseEstimator::from_safetensors(&args.weights)
         .with_context(|| format!("loading {}", args.weights.display()))?;
+    est.set_norm_from_input(args.bn_batch_stats);
+    eprintln!(
+        "batch norms: {}",
+        if args.bn_batch_stats {
+            "each cloud's own statistics"
+        } else {
+            "running estimates"
+        }
+    );
     let pairs = load_pairs(&source)?;
     if let Some(dir) = &args.save_pairs {
         for (name, p) in &pairs {
