@@ -397,6 +397,23 @@ pub fn tensor_points(t: &Tensor) -> Result<Vec<[f32; 3]>> {
     Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
 }
 
+/// Copies an `[n, 3]` f32 tensor into `out` (`n == out.len()`, e.g. a response buffer in shared
+/// memory) straight from its storage, without an intermediate Vec.
+pub fn write_points(t: &Tensor, out: &mut [[f32; 3]]) -> Result<()> {
+    if t.dims() != [out.len(), 3] {
+        candle_core::bail!(
+            "flow has shape {:?}, the output buffer holds {} points",
+            t.dims(),
+            out.len()
+        );
+    }
+    crate::fused::with_data::<f32, _>(t, |d| {
+        for (o, v) in out.iter_mut().zip(d.chunks_exact(3)) {
+            *o = [v[0], v[1], v[2]];
+        }
+    })
+}
+
 /// 3-NN interpolation as a graph op: `values [S, C]`, weights `[Q*3]` -> `[Q, C]`.
 #[derive(Clone, Debug)]
 pub struct Interp {

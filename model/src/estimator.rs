@@ -107,11 +107,7 @@ impl RcpFlowEstimator {
     ) -> Result<(), ModelError> {
         let preds = self.net.forward_points(src, tgt, iterations, self.mode())?;
         let last = preds.last().expect("at least the initial flow");
-        let flat = last.flatten_all()?.to_vec1::<f32>()?;
-        for (o, v) in out.iter_mut().zip(flat.chunks_exact(3)) {
-            *o = [v[0], v[1], v[2]];
-        }
-        Ok(())
+        Ok(crate::blocks::write_points(last, out)?)
     }
 }
 

@@ -627,7 +627,9 @@ fn check_cloud(t: &Tensor, what: &str) -> Result<Vec<[f32; 3]>> {
     Ok(pts)
 }
 
-fn check_points(pts: &[[f32; 3]], what: &str) -> Result<()> {
+/// A cloud the networks accept: MIN_POINTS..=MAX_POINTS points, all finite (`what` names it
+/// in the error).
+pub fn check_points(pts: &[[f32; 3]], what: &str) -> Result<()> {
     if pts.len() < MIN_POINTS || pts.len() > MAX_POINTS {
         bail!(
             "{what}: {} points, the network takes {MIN_POINTS}..={MAX_POINTS}",

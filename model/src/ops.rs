@@ -11,13 +11,7 @@ use candle_core::{
 use rayon::prelude::*;
 use std::sync::Arc;
 
-fn contiguous<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
-    let data = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => bail!("{what}: input must be contiguous"),
-    }
-}
+use crate::fused::contiguous;
 
 /// Writes the column-wise maximum of `rows` of `x` (`[_, c]`) into `out_val`; with `arg`, also
 /// the row of the first maximum of every column.

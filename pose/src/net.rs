@@ -23,9 +23,9 @@ use rcp_model::blocks::{Group, Linear, points_tensor, tensor_points};
 use rcp_model::neighbors;
 use rcp_model::net::{
     FeatureExtraction, FeatureMatching, GruReg, HIDDEN, Levels, PointWiseOptimLayer, Pyramid,
-    SourceContext,
+    SourceContext, check_points,
 };
-use rcp_model::{MAX_ITERATIONS, MAX_POINTS, MIN_POINTS, Mode, RcpConfig};
+use rcp_model::{MAX_ITERATIONS, Mode, RcpConfig};
 
 /// Network hyper-parameters that are not weight shapes.
 #[derive(Clone, Debug, PartialEq)]
@@ -98,19 +98,6 @@ pub struct RcpPoseNet {
     init_prior_logit: Tensor,
     head0: Linear,
     head1: Linear,
-}
-
-fn check_cloud(points: &[[f32; 3]], what: &str) -> Result<()> {
-    if points.len() < MIN_POINTS || points.len() > MAX_POINTS {
-        bail!(
-            "{what}: {} points, the network takes {MIN_POINTS}..={MAX_POINTS}",
-            points.len()
-        );
-    }
-    if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
-        bail!("{what}: point {i} is not finite");
-    }
-    Ok(())
 }
 
 fn level(n: usize, div: usize) -> usize {
@@ -212,8 +199,8 @@ impl RcpPoseNet {
         if iterations > MAX_ITERATIONS {
             bail!("iterations: {iterations} requested, at most {MAX_ITERATIONS}");
         }
-        check_cloud(src, "source cloud")?;
-        check_cloud(tgt, "target cloud")?;
+        check_points(src, "source cloud")?;
+        check_points(tgt, "target cloud")?;
         let dt = self.dtype;
         let div = self.cfg.internal_divisor;
         let (sp, tp) = rayon::join(|| pyramid(src, div, dt), || pyramid(tgt, div, dt));
@@ -296,26 +283,25 @@ pub fn pose_losses(src: &Tensor, out: &PoseOutput, truth: &PoseTensors) -> Resul
     let want = truth.apply(src)?;
     out.poses
         .iter()
-        .map(|p| {
-            (p.apply(src)? - &want)?
-                .sqr()?
-                .sum(D::Minus1)?
-                .affine(1.0, 1e-12)?
-                .sqrt()?
-                .mean_all()
-        })
+        .map(|p| mean_distance(&p.apply(src)?, &want))
         .collect()
 }
 
-/// Mean distance between the points moved by a flow and by the true pose: the direct
-/// correspondence loss that teaches the features to match before any Kabsch fit.
-pub fn flow_loss(f: &FlowAtPoints, truth: &PoseTensors) -> Result<Tensor> {
-    ((&f.points + &f.flow)? - truth.apply(&f.points)?)?
+/// Mean Euclidean distance between the rows of two `[n, 3]` tensors (a tiny floor under the
+/// square root keeps the gradient finite where they coincide).
+fn mean_distance(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    (a - b)?
         .sqr()?
         .sum(D::Minus1)?
         .affine(1.0, 1e-12)?
         .sqrt()?
         .mean_all()
+}
+
+/// Mean distance between the points moved by a flow and by the true pose: the direct
+/// correspondence loss that teaches the features to match before any Kabsch fit.
+pub fn flow_loss(f: &FlowAtPoints, truth: &PoseTensors) -> Result<Tensor> {
+    mean_distance(&(&f.points + &f.flow)?, &truth.apply(&f.points)?)
 }
 
 /// The ground truth as tensors.

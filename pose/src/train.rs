@@ -31,6 +31,10 @@ pub struct Trainer {
 /// Metadata key of [`Trainer::matching_weight`] in checkpoints.
 pub const MATCHING_WEIGHT_KEY: &str = "matching_weight";
 
+fn valid_matching_weight(w: f64) -> bool {
+    w.is_finite() && w >= 0.0
+}
+
 /// What one step did.
 #[derive(Clone, Debug)]
 pub struct StepOutcome {
@@ -58,7 +62,7 @@ impl Trainer {
         adam: AdamWConfig,
         matching_weight: f64,
     ) -> Result<Self, PoseError> {
-        if !(matching_weight.is_finite() && matching_weight >= 0.0) {
+        if !valid_matching_weight(matching_weight) {
             return Err(PoseError::Input(format!(
                 "matching weight {matching_weight}: must be finite and >= 0"
             )));
@@ -95,7 +99,7 @@ impl Trainer {
             Some(v) => v
                 .parse::<f64>()
                 .ok()
-                .filter(|x| x.is_finite() && *x >= 0.0)
+                .filter(|x| valid_matching_weight(*x))
                 .ok_or_else(|| PoseError::Metadata {
                     key: MATCHING_WEIGHT_KEY.into(),
                     problem: format!("`{v}` is not a finite number >= 0"),

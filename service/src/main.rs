@@ -88,21 +88,16 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let worker_threads = Some(args.worker_threads);
-    let previous_env = worker_threads.map(|threads| {
-        let before = ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"].map(|k| (k, std::env::var(k)));
-        // SAFETY: nothing has started a thread yet (clap parsing does not).
-        unsafe { daemon::set_candle_thread_env(usize::from(threads)) };
-        before
-    });
+    let threads = args.worker_threads;
+    let before = ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"].map(|k| (k, std::env::var(k)));
+    // SAFETY: nothing has started a thread yet (clap parsing does not).
+    unsafe { daemon::set_candle_thread_env(usize::from(threads)) };
     init_logging(args.log, &args.log_level);
-    if let (Some(threads), Some(before)) = (worker_threads, previous_env) {
-        for (name, value) in before {
-            if let Ok(value) = value
-                && value != threads.to_string()
-            {
-                tracing::warn!("{name}={value} from the environment replaced by --worker-threads");
-            }
+    for (name, value) in before {
+        if let Ok(value) = value
+            && value != threads.to_string()
+        {
+            tracing::warn!("{name}={value} from the environment replaced by --worker-threads");
         }
     }
     // iceoryx2 warns "No config file was loaded" in every process (its defaults are what rcpd
@@ -133,7 +128,7 @@ fn main() -> ExitCode {
         },
         max_points: args.max_points,
         workers: args.workers,
-        worker_threads: worker_threads.map(usize::from),
+        worker_threads: Some(usize::from(threads)),
         queue_capacity: args.queue,
         max_clients: args.max_clients,
         max_in_flight_per_client: args.max_in_flight,
