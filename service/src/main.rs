@@ -28,8 +28,8 @@ struct Args {
     /// iceoryx2 service name clients connect to.
     #[arg(long, default_value = "rcp")]
     service: String,
-    /// Estimator to serve.
-    #[arg(long, value_enum, default_value_t = EstimatorKind::Icp)]
+    /// Estimator to serve: the trained RCP networks (default) or rigid ICP.
+    #[arg(long, value_enum, default_value_t = EstimatorKind::Rcp)]
     estimator: EstimatorKind,
     /// Scene-flow weights (safetensors) for `--estimator rcp`; default: the shipped weights
     /// compiled into this binary (`weights/rcp-flow.safetensors`).

@@ -24,7 +24,7 @@ fn payload(n: usize) -> Vec<f32> {
 #[test]
 fn daemon_refuses_each_bad_request_with_its_code_and_keeps_serving() {
     let service = unique_service("bad");
-    let _daemon = Daemon::start(&service, &["--max-points", "1000"]);
+    let _daemon = Daemon::start(&service, &["--estimator", "icp", "--max-points", "1000"]);
     let mut client = Client::connect(&service, Duration::from_secs(10)).unwrap();
 
     let mut nan = payload(20);
@@ -170,7 +170,7 @@ fn daemon_refuses_each_bad_request_with_its_code_and_keeps_serving() {
 #[test]
 fn client_checks_match_the_daemon_limits() {
     let service = unique_service("badc");
-    let _daemon = Daemon::start(&service, &["--max-points", "1000"]);
+    let _daemon = Daemon::start(&service, &["--estimator", "icp", "--max-points", "1000"]);
     let mut client = Client::connect(&service, Duration::from_secs(10)).unwrap();
     let ok = blob(100, 1);
 

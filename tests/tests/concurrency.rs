@@ -11,7 +11,7 @@ use rcp_tests::*;
 #[test]
 fn four_concurrent_clients_each_get_their_own_answer() {
     let service = unique_service("conc");
-    let _daemon = Daemon::start(&service, &[]);
+    let _daemon = Daemon::start(&service, &["--estimator", "icp"]);
     let barrier = Arc::new(Barrier::new(4));
     let threads: Vec<_> = (0..4u32)
         .map(|k| {
@@ -58,7 +58,17 @@ fn four_concurrent_clients_each_get_their_own_answer() {
 #[test]
 fn ping_is_answered_while_the_only_worker_is_busy() {
     let service = unique_service("busy");
-    let _daemon = Daemon::start(&service, &["--workers", "1", "--icp-max-iterations", "200"]);
+    let _daemon = Daemon::start(
+        &service,
+        &[
+            "--estimator",
+            "icp",
+            "--workers",
+            "1",
+            "--icp-max-iterations",
+            "200",
+        ],
+    );
     let source = blob(32_768, 5);
     let target = moved(&source, &motion(6));
     let heavy_service = service.clone();
@@ -87,7 +97,10 @@ fn ping_is_answered_while_the_only_worker_is_busy() {
 #[test]
 fn a_full_queue_answers_overloaded_at_once() {
     let service = unique_service("over");
-    let _daemon = Daemon::start(&service, &["--workers", "1", "--queue", "1"]);
+    let _daemon = Daemon::start(
+        &service,
+        &["--estimator", "icp", "--workers", "1", "--queue", "1"],
+    );
     let clients = 6;
     let barrier = Arc::new(Barrier::new(clients));
     let threads: Vec<_> = (0..clients as u32)

@@ -10,7 +10,17 @@ use rcp_tests::*;
 #[test]
 fn a_client_killed_mid_request_does_not_hurt_the_daemon() {
     let service = unique_service("killc");
-    let _daemon = Daemon::start(&service, &["--workers", "1", "--icp-max-iterations", "200"]);
+    let _daemon = Daemon::start(
+        &service,
+        &[
+            "--estimator",
+            "icp",
+            "--workers",
+            "1",
+            "--icp-max-iterations",
+            "200",
+        ],
+    );
     let dir = tempfile::tempdir().unwrap();
     let source = blob(32_768, 4);
     let target = moved(&source, &motion(5));
@@ -66,7 +76,7 @@ fn a_client_killed_mid_request_does_not_hurt_the_daemon() {
 #[test]
 fn a_client_recovers_after_the_daemon_is_killed_and_restarted() {
     let service = unique_service("killd");
-    let daemon = Daemon::start(&service, &[]);
+    let daemon = Daemon::start(&service, &["--estimator", "icp"]);
     let mut client = Client::connect_with(
         &service,
         ClientOptions {
@@ -107,7 +117,7 @@ fn a_client_recovers_after_the_daemon_is_killed_and_restarted() {
         errors.push(e.to_string());
     }
 
-    let _daemon = Daemon::start(&service, &[]);
+    let _daemon = Daemon::start(&service, &["--estimator", "icp"]);
     let deadline = Instant::now() + Duration::from_secs(10);
     let flow = loop {
         match client.flow(&source, &target, 7) {
@@ -127,7 +137,7 @@ fn a_client_recovers_after_the_daemon_is_killed_and_restarted() {
 #[test]
 fn sigterm_shuts_down_cleanly_and_clients_notice_at_once() {
     let service = unique_service("term");
-    let mut daemon = Daemon::start(&service, &[]);
+    let mut daemon = Daemon::start(&service, &["--estimator", "icp"]);
     let mut client = Client::connect(&service, Duration::from_secs(5)).unwrap();
     client.info().unwrap();
     let status = daemon

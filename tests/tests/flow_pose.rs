@@ -10,7 +10,7 @@ use rcp_tests::*;
 #[test]
 fn library_flow_and_pose_match_the_true_motion() {
     let service = unique_service("lib");
-    let _daemon = Daemon::start(&service, &[]);
+    let _daemon = Daemon::start(&service, &["--estimator", "icp"]);
     let mut client = Client::connect(&service, Duration::from_secs(10)).unwrap();
     let info = client.info().unwrap();
     assert_eq!(info.estimator, "icp");
@@ -66,7 +66,7 @@ fn library_flow_and_pose_match_the_true_motion() {
 #[test]
 fn rcpctl_ping_flow_and_pose_with_files() {
     let service = unique_service("ctl");
-    let _daemon = Daemon::start(&service, &[]);
+    let _daemon = Daemon::start(&service, &["--estimator", "icp"]);
     let dir = tempfile::tempdir().unwrap();
     let source = blob(2048, 3);
     let truth = motion(1);

@@ -144,6 +144,8 @@ fn a_flooding_client_does_not_starve_a_polite_one() {
     let _daemon = Daemon::start(
         &service,
         &[
+            "--estimator",
+            "icp",
             "--workers",
             "1",
             "--queue",

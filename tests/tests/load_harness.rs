@@ -28,7 +28,7 @@ fn read_json(path: &Path) -> Value {
 #[test]
 fn closed_loop_report_has_every_figure_and_matches_the_daemon() {
     let service = unique_service("load");
-    let _daemon = Daemon::start(&service, &[]);
+    let _daemon = Daemon::start(&service, &["--estimator", "icp"]);
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("r.json");
     let png = dir.path().join("r.png");
@@ -85,7 +85,10 @@ fn closed_loop_report_has_every_figure_and_matches_the_daemon() {
 #[test]
 fn open_loop_overload_counts_refusals_by_code_and_reads_pair_folders() {
     let service = unique_service("loadover");
-    let _daemon = Daemon::start(&service, &["--workers", "1", "--queue", "1"]);
+    let _daemon = Daemon::start(
+        &service,
+        &["--estimator", "icp", "--workers", "1", "--queue", "1"],
+    );
     let dir = tempfile::tempdir().unwrap();
     for k in 0..2u32 {
         let pc1 = blob(3000, k);

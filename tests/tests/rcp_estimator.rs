@@ -83,3 +83,21 @@ fn rcpd_refuses_to_start_with_a_missing_weights_file() {
         "stderr should name the file: {stderr}"
     );
 }
+
+#[test]
+fn rcpd_serves_the_rcp_networks_by_default() {
+    let service = unique_service("default");
+    let daemon = Daemon::start(&service, &["--workers", "1"]);
+    assert!(
+        daemon.log_text().contains("estimator=rcp"),
+        "ready line without estimator=rcp:\n{}",
+        daemon.log_text()
+    );
+    let mut client = Client::connect(&service, Duration::from_secs(60)).unwrap();
+    assert_eq!(client.info().unwrap().estimator, "rcp");
+    let source = blob(512, 7);
+    let target = moved(&source, &motion(1));
+    let flow = client.flow(&source, &target, 1).unwrap();
+    assert_eq!(flow.vectors.len(), source.len());
+    assert!(finite(&flow.vectors));
+}
