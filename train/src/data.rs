@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rcp_io::FlowSample;
-use rcp_sim::SceneKind;
+use rcp_sim::{MeshLibrary, SceneKind, SimConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
@@ -66,29 +66,52 @@ impl SimKind {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum DataConfig {
     /// Generated on the fly; `lidar_fraction` of the samples are LiDAR sweeps, the rest
-    /// FlyingThings3D-like scenes.
-    Sim { lidar_fraction: f64 },
+    /// FlyingThings3D-like scenes, whose objects also come from the `.ply`/`.obj` meshes in
+    /// `meshes` when given (`sim/fetch-meshes.sh` fetches real ones).
+    Sim {
+        lidar_fraction: f64,
+        /// Absent in checkpoints written before the option existed: procedural shapes only.
+        #[serde(default)]
+        meshes: Option<PathBuf>,
+    },
     /// HPLFlowNet sample folders below `root`, drawn uniformly.
     Folder { root: PathBuf },
 }
 
 /// A source of labelled pairs, addressed by seed.
 pub enum DataSource {
-    Sim { lidar_fraction: f64 },
-    Folder { dirs: Vec<PathBuf> },
+    Sim {
+        lidar_fraction: f64,
+        /// The generators' settings; `library` holds the meshes, if any.
+        sim: Box<SimConfig>,
+    },
+    Folder {
+        dirs: Vec<PathBuf>,
+    },
 }
 
 impl DataSource {
     pub fn open(cfg: &DataConfig) -> Result<Self, TrainError> {
         match cfg {
-            DataConfig::Sim { lidar_fraction } => {
+            DataConfig::Sim {
+                lidar_fraction,
+                meshes,
+            } => {
                 if !(0.0..=1.0).contains(lidar_fraction) {
                     return Err(TrainError::Config(format!(
                         "lidar fraction {lidar_fraction} is outside [0, 1]"
                     )));
                 }
+                let library = match meshes {
+                    None => None,
+                    Some(dir) => Some(std::sync::Arc::new(load_meshes(dir)?)),
+                };
                 Ok(Self::Sim {
                     lidar_fraction: *lidar_fraction,
+                    sim: Box::new(SimConfig {
+                        library,
+                        ..SimConfig::default()
+                    }),
                 })
             }
             DataConfig::Folder { root } => {
@@ -108,7 +131,10 @@ impl DataSource {
     /// The pair for `seed` (and the kind, for simulated data).
     pub fn sample(&self, seed: u64) -> Result<(FlowSample, Option<SimKind>), TrainError> {
         match self {
-            Self::Sim { lidar_fraction } => {
+            Self::Sim {
+                lidar_fraction,
+                sim,
+            } => {
                 let mut rng = ChaCha8Rng::seed_from_u64(mix(seed ^ 0x5eed));
                 let kind = if rng.random::<f64>() < *lidar_fraction {
                     SimKind::Lidar
@@ -116,7 +142,7 @@ impl DataSource {
                     SimKind::Things
                 };
                 Ok((
-                    rcp_sim::generate_flow_sample(kind.scene_kind(), seed),
+                    rcp_sim::generate_flow_detail(kind.scene_kind(), seed, sim).sample,
                     Some(kind),
                 ))
             }
@@ -126,6 +152,20 @@ impl DataSource {
             }
         }
     }
+}
+
+/// The mesh library of `--meshes`: an error names the directory when it cannot be read or holds
+/// no mesh, so a run never silently trains on procedural shapes only.
+pub fn load_meshes(dir: &Path) -> Result<MeshLibrary, TrainError> {
+    let lib = MeshLibrary::load_dir(dir)
+        .map_err(|e| TrainError::Config(format!("meshes {}: {e}", dir.display())))?;
+    if lib.is_empty() {
+        return Err(TrainError::Config(format!(
+            "meshes {}: no .ply or .obj mesh with triangles in it (sim/fetch-meshes.sh fetches some)",
+            dir.display()
+        )));
+    }
+    Ok(lib)
 }
 
 /// Reads one HPLFlowNet folder, checking that pc1 and pc2 pair up row by row.
@@ -251,6 +291,73 @@ mod tests {
             .map(|(i, p)| [p[0] + 0.1 * (i % 7) as f32, p[1], p[2] - 0.2])
             .collect();
         FlowSample { pc1, pc2 }
+    }
+
+    /// A tetrahedron-like open mesh in `dir`, enough for the library to load.
+    fn write_mesh(dir: &Path) {
+        std::fs::write(
+            dir.join("tet.obj"),
+            "v 0 0 0\nv 2 0 0\nv 0 2 0\nv 0 0 2\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n",
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn meshes_change_the_things_scenes_deterministically() {
+        let d = tempfile::tempdir().unwrap();
+        write_mesh(d.path());
+        let things_only = |meshes: Option<PathBuf>| {
+            DataSource::open(&DataConfig::Sim {
+                lidar_fraction: 0.0,
+                meshes,
+            })
+            .unwrap()
+        };
+        let plain = things_only(None);
+        let with = things_only(Some(d.path().to_path_buf()));
+        let again = things_only(Some(d.path().to_path_buf()));
+        let mut differ = 0;
+        for seed in 0..6 {
+            let (a, _) = plain.sample(seed).unwrap();
+            let (b, kind) = with.sample(seed).unwrap();
+            let (c, _) = again.sample(seed).unwrap();
+            assert_eq!(kind, Some(SimKind::Things));
+            assert_eq!(b.pc1, c.pc1, "seed {seed}: not deterministic");
+            assert_eq!(b.pc2, c.pc2);
+            if a.pc1 != b.pc1 {
+                differ += 1;
+            }
+        }
+        // each object is a library mesh with probability 0.3, several objects per scene
+        assert!(differ > 0, "the meshes never appeared in 6 scenes");
+    }
+
+    #[test]
+    fn a_mesh_directory_without_meshes_is_refused_by_name() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("readme.txt"), "no mesh").unwrap();
+        let err = DataSource::open(&DataConfig::Sim {
+            lidar_fraction: 0.5,
+            meshes: Some(d.path().to_path_buf()),
+        })
+        .err()
+        .expect("an empty mesh directory must be an error");
+        let msg = err.to_string();
+        assert!(msg.contains("no .ply or .obj"), "{msg}");
+        assert!(msg.contains(&d.path().display().to_string()), "{msg}");
+    }
+
+    #[test]
+    fn configs_written_before_meshes_existed_still_load() {
+        let old = r#"{"Sim":{"lidar_fraction":0.5}}"#;
+        let cfg: DataConfig = serde_json::from_str(old).unwrap();
+        assert_eq!(
+            cfg,
+            DataConfig::Sim {
+                lidar_fraction: 0.5,
+                meshes: None
+            }
+        );
     }
 
     #[test]

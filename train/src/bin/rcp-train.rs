@@ -58,6 +58,11 @@ struct Args {
     /// Train on HPLFlowNet sample folders below DIR instead of simulated scenes.
     #[arg(long)]
     data: Option<PathBuf>,
+    /// Also draw the objects of things-like training scenes from the .ply/.obj meshes in DIR
+    /// (`sim/fetch-meshes.sh DIR` fetches real ones); stored in the checkpoint, so a resumed
+    /// run needs the same directory.
+    #[arg(long, value_name = "DIR", conflicts_with = "data")]
+    meshes: Option<PathBuf>,
     /// Share of LiDAR-like scenes among the simulated ones (the rest is things-like).
     #[arg(long, default_value_t = 0.5)]
     lidar_fraction: f64,
@@ -137,6 +142,7 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
         Some(root) => DataConfig::Folder { root: root.clone() },
         None => DataConfig::Sim {
             lidar_fraction: a.lidar_fraction,
+            meshes: a.meshes.clone(),
         },
     };
     let iterations = a.iterations.unwrap_or(p.iterations);
@@ -172,6 +178,7 @@ fn main() -> anyhow::Result<()> {
             ("--norm-from-input", args.norm_from_input),
             ("--released-start", args.released_start),
             ("--matching-weight", args.matching_weight.is_some()),
+            ("--meshes", args.meshes.is_some()),
         ];
         if let Some((flag, _)) = fixed.iter().find(|(_, given)| *given) {
             bail!(
