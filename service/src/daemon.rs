@@ -448,7 +448,7 @@ fn dispatch(
         Ok(shape) => shape,
         Err(error) => {
             let _span = info_span!("request", id = header.request_id, task = header.task).entered();
-            reply_error(&request, &header, &error, received, notifier, shared);
+            reply_error(request, &header, &error, received, notifier, shared);
             return;
         }
     };
@@ -462,7 +462,7 @@ fn dispatch(
                 response.stats = stats(shared, service, queue);
             }
             response.timings.total_us = micros(received.elapsed());
-            send_header_only(&request, response, notifier, shared);
+            send_header_only(request, response, notifier, shared);
             debug!(total_us = response.timings.total_us, "served");
         }
         Task::Flow | Task::Pose => {
@@ -482,7 +482,7 @@ fn dispatch(
                 .entered();
                 let error = ProtoError::new(ErrorCode::Overloaded, detail);
                 reply_error(
-                    &job.request,
+                    job.request,
                     &header,
                     &error,
                     job.received,
@@ -568,7 +568,7 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: Option<&rayo
     let check_start = Instant::now();
     let (source, target) = rcp_proto::split_clouds(&shape, request.payload());
     if let Err(error) = rcp_proto::check_clouds(source, target) {
-        reply_error(&request, &header, &error, received, notifier, shared);
+        reply_error(request, &header, &error, received, notifier, shared);
         return;
     }
     let check = check_start.elapsed();
@@ -584,7 +584,7 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: Option<&rayo
                     shape.response_floats()
                 ),
             );
-            reply_error(&request, &header, &error, received, notifier, shared);
+            reply_error(request, &header, &error, received, notifier, shared);
             return;
         }
     };
@@ -606,7 +606,7 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: Option<&rayo
         Err(e) => {
             drop(loan);
             let error = ProtoError::new(ErrorCode::EstimatorFailed, e.0);
-            reply_error(&request, &header, &error, received, notifier, shared);
+            reply_error(request, &header, &error, received, notifier, shared);
             return;
         }
     };
@@ -653,7 +653,7 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: Option<&rayo
 
 /// Sends a header-only response carrying `error`; logs it with the request's span.
 fn reply_error(
-    request: &Request,
+    request: Request,
     header: &RequestHeader,
     error: &ProtoError,
     received: Instant,
@@ -667,12 +667,15 @@ fn reply_error(
     send_header_only(request, response, notifier, shared);
 }
 
+/// Consumes the request: its borrow is released before the client is woken, as on the success
+/// path of `serve`, so a client that sends its next request at once finds its borrow free.
 fn send_header_only(
-    request: &Request,
+    request: Request,
     response: ResponseHeader,
     notifier: &Notifier<Ipc>,
     shared: &Shared,
 ) {
+    let reply_token = request.user_header().reply_token;
     let sent = match request.loan_slice_uninit(0) {
         Ok(loan) => {
             let mut loan = loan.write_from_fn(|_| 0.0f32);
@@ -682,10 +685,11 @@ fn send_header_only(
         }
         Err(e) => Err(format!("cannot loan a response: {e:?}")),
     };
+    drop(request);
     match sent {
         Ok(()) => {
             shared.counters.count(response.status);
-            layout::notify_client(notifier, request.user_header().reply_token);
+            layout::notify_client(notifier, reply_token);
         }
         Err(e) => warn!(error = %e, "cannot answer request"),
     }

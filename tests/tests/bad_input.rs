@@ -200,3 +200,30 @@ fn client_checks_match_the_daemon_limits() {
 
     assert!(client.pose(&ok, &ok, 7).is_ok());
 }
+
+/// Refusals from a worker (here: a NaN point) release the borrowed request before the client is
+/// woken, as answers do. Otherwise a client that sends its next request at once finds its one
+/// borrow still held, and the receive loop logs `receive failed` (`ExceedsMaxBorrows`) and
+/// leaves the request for its next tick.
+#[test]
+fn back_to_back_refusals_never_find_the_borrow_still_held() {
+    let service = unique_service("b2b");
+    let daemon = Daemon::start(&service, &["--estimator", "icp", "--workers", "1"]);
+    let mut client = Client::connect(&service, Duration::from_secs(10)).unwrap();
+    let mut nan = payload(20);
+    nan[3 * 4] = f32::NAN; // source point 4
+    for i in 0..300 {
+        let response = client.send_raw(flow_header(10, 10), &nan).unwrap();
+        let err = response.result().expect_err("NaN refused");
+        assert_eq!(
+            err.code,
+            ErrorCode::NonFiniteCoordinate,
+            "request {i}: {err}"
+        );
+    }
+    let log = daemon.log_text();
+    assert!(
+        !log.contains("receive failed"),
+        "the receive loop met a held borrow:\n{log}"
+    );
+}
