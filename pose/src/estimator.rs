@@ -9,7 +9,8 @@ use rcp_model::Mode;
 use std::path::Path;
 
 /// The pose network with frozen weights (plain tensors, no gradient tracking). Batch norms use
-/// their running estimates (Mode::Eval) unless [`RcpPoseEstimator::set_norm_from_input`].
+/// what the weights ask for ([`PoseConfig::inference_input_stats`]: each cloud's own
+/// statistics, else the running estimates) unless [`RcpPoseEstimator::set_norm_from_input`].
 pub struct RcpPoseEstimator {
     net: RcpPoseNet,
     mode: Mode,
@@ -21,7 +22,7 @@ impl RcpPoseEstimator {
         let vb = VarBuilder::from_tensors(w.tensors, DType::F32, &Device::Cpu);
         Ok(Self {
             net: RcpPoseNet::new(vb, &w.config)?,
-            mode: Mode::Eval,
+            mode: w.config.inference_mode(),
         })
     }
 
@@ -36,7 +37,7 @@ impl RcpPoseEstimator {
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
         Ok(Self {
             net: RcpPoseNet::new(vb, cfg)?,
-            mode: Mode::Eval,
+            mode: cfg.inference_mode(),
         })
     }
 

@@ -224,7 +224,8 @@ pub struct EvalPoseArgs {
     /// Also save the simulated pairs as pair folders here (reusable by other tools)
     #[arg(long)]
     pub save_pairs: Option<PathBuf>,
-    /// Batch norms use each cloud's own statistics instead of the running estimates
+    /// Batch norms use each cloud's own statistics instead of the running estimates (weights
+    /// whose metadata says `inference_input_stats = true` do so without this flag)
     #[arg(long)]
     pub bn_batch_stats: bool,
 }
@@ -254,10 +255,12 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     let mut est = RcpPoseEstimator::from_safetensors(&args.weights)
         .with_context(|| format!("loading {}", args.weights.display()))?;
-    est.set_norm_from_input(args.bn_batch_stats);
+    if args.bn_batch_stats {
+        est.set_norm_from_input(true);
+    }
     eprintln!(
         "batch norms: {}",
-        if args.bn_batch_stats {
+        if est.mode() == rcp_model::Mode::EvalInputStats {
             "each cloud's own statistics"
         } else {
             "running estimates"

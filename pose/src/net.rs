@@ -38,6 +38,22 @@ pub struct PoseConfig {
     /// Internal resolution = input points / this (4: the flow network's 1/4 level; 2: twice
     /// as many points, the first set_conv then runs on every input point).
     pub internal_divisor: usize,
+    /// The residual head's hidden layer is a leaky ReLU (slope 0.1) instead of a ReLU. With a
+    /// ReLU and one pooled vector per step, every unit can switch off for every input (measured
+    /// in session 4: pose_head.0 and the whole GRU got exactly zero gradient from step ~150
+    /// on), leaving dZ a learnt constant; a leaky unit always passes gradient.
+    pub leaky_head: bool,
+    /// The residual rotation turns the cloud about the centroid of the source moved by Z
+    /// (`x -> dR (x - c) + c + dt`) instead of about the origin, so a rotation correction does
+    /// not also shift the cloud by `(I - dR) c` (|c| reaches 0.87 under the protocol's
+    /// translations) that the head would have to cancel.
+    pub residual_about_centroid: bool,
+    /// Inference normalises the batch norms with each cloud's own statistics
+    /// ([`Mode::EvalInputStats`]), what batch-1 training saw; the running estimates mix clouds
+    /// at other positions and measured much worse (session 4, 10-degree pairs: Error(t) 0.31
+    /// with the running estimates vs 0.025 with the cloud's own). Read by the estimator and the
+    /// trainer's validation; stored in the weights.
+    pub inference_input_stats: bool,
 }
 
 impl Default for PoseConfig {
@@ -51,6 +67,9 @@ impl Default for PoseConfig {
             },
             residual_scale: 0.1,
             internal_divisor: 4,
+            leaky_head: false,
+            residual_about_centroid: false,
+            inference_input_stats: false,
         }
     }
 }
@@ -65,11 +84,26 @@ pub struct FlowAtPoints {
 impl PoseConfig {
     /// The start of new training runs: gated matching (the matched flow enters through a
     /// learned gate that starts at 0) with the flow network's training initialisation, see
-    /// [`crate::weights::new_trainable`]. [`PoseConfig::default`] is the released-style start.
+    /// [`crate::weights::new_trainable`], a leaky residual head turning about the moved
+    /// cloud's centroid, and inference with each cloud's own batch-norm statistics.
+    /// [`PoseConfig::default`] is the released-style start (and what weights without these
+    /// keys in their metadata mean).
     pub fn training_start() -> Self {
         let mut cfg = Self::default();
         cfg.blocks.gated_matching = true;
+        cfg.leaky_head = true;
+        cfg.residual_about_centroid = true;
+        cfg.inference_input_stats = true;
         cfg
+    }
+
+    /// The batch-norm mode of inference with these weights.
+    pub fn inference_mode(&self) -> Mode {
+        if self.inference_input_stats {
+            Mode::EvalInputStats
+        } else {
+            Mode::Eval
+        }
     }
 }
 
@@ -157,6 +191,15 @@ fn residual_pose(x: &Tensor) -> Result<PoseTensors> {
     Ok(PoseTensors {
         rotation: crate::kabsch::quaternion_to_matrix(&q)?,
         translation: x.narrow(0, 4, 3)?.reshape((1, 3))?,
+    })
+}
+
+/// `x -> R (x - c) + c + t`: the motion `(R, t)` with its rotation about `c [1, 3]`.
+fn about_centre(p: &PoseTensors, c: &Tensor) -> Result<PoseTensors> {
+    let rc = c.matmul(&p.rotation.t()?)?;
+    Ok(PoseTensors {
+        rotation: p.rotation.clone(),
+        translation: ((&p.translation + c)? - rc)?,
     })
 }
 
@@ -255,11 +298,23 @@ impl RcpPoseNet {
                 .gru
                 .forward(&hidden, &l.t4, &f_w, &cost, &aux_flow, &sx, mode)?;
             let pooled = hidden.max_keepdim(0)?; // [1, HIDDEN]
+            let h = self.head0.forward(&pooled)?;
+            let h = if self.cfg.leaky_head {
+                candle_nn::ops::leaky_relu(&h, 0.1)?
+            } else {
+                h.relu()?
+            };
             let r = self
                 .head1
-                .forward(&self.head0.forward(&pooled)?.relu()?)?
+                .forward(&h)?
                 .affine(self.cfg.residual_scale, 0.0)?;
             let dz = residual_pose(&r)?;
+            let dz = if self.cfg.residual_about_centroid {
+                let c = z.apply(&l.t4)?.mean_keepdim(0)?.detach(); // [1, 3]
+                about_centre(&dz, &c)?
+            } else {
+                dz
+            };
             poses.push(dz.compose(&z)?);
             auxiliary.push(z);
         }
@@ -289,7 +344,7 @@ pub fn pose_losses(src: &Tensor, out: &PoseOutput, truth: &PoseTensors) -> Resul
 
 /// Mean Euclidean distance between the rows of two `[n, 3]` tensors (a tiny floor under the
 /// square root keeps the gradient finite where they coincide).
-fn mean_distance(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+pub fn mean_distance(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     (a - b)?
         .sqr()?
         .sum(D::Minus1)?
@@ -312,4 +367,111 @@ pub fn truth_tensors(m: &[[f64; 4]; 4], dtype: DType) -> Result<PoseTensors> {
         rotation: Tensor::from_vec(r, (3, 3), &Device::Cpu)?.to_dtype(dtype)?,
         translation: Tensor::from_vec(t, (1, 3), &Device::Cpu)?.to_dtype(dtype)?,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::weights::new_trainable;
+    use candle_nn::VarMap;
+    use rcp_sim::{ShapeSplit, generate_pose_pair};
+
+    fn t(v: &[f64], shape: (usize, usize)) -> Tensor {
+        Tensor::from_vec(v.to_vec(), shape, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn about_centre_keeps_the_centre_and_turns_about_it() {
+        let q = Tensor::new(&[0.9f64, 0.3, -0.2, 0.1], &Device::Cpu).unwrap();
+        let q = q
+            .broadcast_div(&q.sqr().unwrap().sum_all().unwrap().sqrt().unwrap())
+            .unwrap();
+        let p = PoseTensors {
+            rotation: crate::kabsch::quaternion_to_matrix(&q).unwrap(),
+            translation: t(&[0.1, -0.2, 0.05], (1, 3)),
+        };
+        let c = t(&[0.4, 0.3, -0.5], (1, 3));
+        let a = about_centre(&p, &c).unwrap();
+        // the centre only moves by the translation
+        let got: Vec<f64> = a
+            .apply(&c)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for (g, w) in got.iter().zip([0.5, 0.1, -0.45]) {
+            assert!((g - w).abs() < 1e-12, "{got:?}");
+        }
+        // any point: R (x - c) + c + t
+        let x = t(&[1.0, -0.5, 0.2, 0.0, 0.7, 0.3], (2, 3));
+        let want = (p
+            .apply(&x.broadcast_sub(&c).unwrap())
+            .unwrap()
+            .broadcast_add(&c)
+            .unwrap()
+            - a.apply(&x).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap();
+        assert!(want < 1e-12, "{want}");
+    }
+
+    /// Gradient norms of the pose head's first layer and of the GRU when every unit of the
+    /// head's hidden layer is switched off (bias -100) and the last layer is not zero.
+    fn grads_with_a_switched_off_head(cfg: &PoseConfig) -> (f64, f64) {
+        let (net, vm): (RcpPoseNet, VarMap) = new_trainable(cfg, 3, DType::F32).unwrap();
+        {
+            let data = vm.data().lock().unwrap();
+            let b = &data["pose_head.0.bias"];
+            b.set(&(b.ones_like().unwrap() * -100.0).unwrap()).unwrap();
+            let w = &data["pose_head.1.weight"];
+            w.set(&(w.ones_like().unwrap() * 0.01).unwrap()).unwrap();
+        }
+        let mut p = generate_pose_pair(ShapeSplit::Train, 5);
+        p.src.truncate(256);
+        p.tgt.truncate(256);
+        let out = net.forward(&p.src, &p.tgt, 1, Mode::Train).unwrap();
+        let truth = truth_tensors(&p.transform.unwrap(), DType::F32).unwrap();
+        let src = net.points(&p.src).unwrap();
+        let loss = pose_losses(&src, &out, &truth).unwrap().pop().unwrap();
+        let g = loss.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        let norm = |prefix: &str| -> f64 {
+            data.iter()
+                .filter(|(n, _)| n.starts_with(prefix))
+                .filter_map(|(_, v)| g.get(v.as_tensor()))
+                .map(|t| {
+                    t.sqr()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap() as f64
+                })
+                .sum::<f64>()
+                .sqrt()
+        };
+        (norm("pose_head.0."), norm("gru."))
+    }
+
+    #[test]
+    fn leaky_head_passes_gradient_where_a_relu_head_is_dead() {
+        let relu = PoseConfig {
+            leaky_head: false,
+            ..PoseConfig::training_start()
+        };
+        let (head, gru) = grads_with_a_switched_off_head(&relu);
+        assert_eq!(
+            (head, gru),
+            (0.0, 0.0),
+            "a dead ReLU layer blocks everything"
+        );
+        let (head, gru) = grads_with_a_switched_off_head(&PoseConfig::training_start());
+        assert!(head > 0.0 && gru > 0.0, "leaky: head {head}, gru {gru}");
+    }
 }

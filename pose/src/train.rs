@@ -14,9 +14,142 @@ use rcp_geom::RigidTransform;
 use rcp_geom::nalgebra::Matrix4;
 use rcp_io::PosePair;
 use rcp_model::Mode;
-use rcp_sim::{ShapeSplit, generate_pose_pair};
+use rcp_sim::{ShapeSplit, SimConfig, generate_pose_detail};
 use std::collections::HashMap;
 use std::path::Path;
+
+/// How the training pairs are drawn: the paper's protocol at the end (rotation up to
+/// `max_angle_deg` about each axis, `keep` of each cloud, noise sigma `noise_sigma`), reached by
+/// a linear ramp of the rotation limit from `start_angle_deg` at step 0 to `max_angle_deg` at
+/// step `angle_ramp_steps` (absolute optimiser steps, so a resumed run continues the ramp), so
+/// that the network first meets rotations small enough for closest points to be informative.
+/// Stored in the checkpoint's metadata (keys `protocol.*`; absent = the full protocol, the runs
+/// before it existed). Validation always uses the full protocol.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainProtocol {
+    pub max_angle_deg: f64,
+    pub start_angle_deg: f64,
+    pub angle_ramp_steps: u64,
+    pub keep: f32,
+    pub noise_sigma: f32,
+}
+
+impl Default for TrainProtocol {
+    /// The evaluation protocol from the first step (what every run before session 4 used).
+    fn default() -> Self {
+        let p = rcp_sim::PoseConfig::default();
+        Self {
+            max_angle_deg: p.max_angle_deg,
+            start_angle_deg: p.max_angle_deg,
+            angle_ramp_steps: 0,
+            keep: p.keep,
+            noise_sigma: p.noise_sigma,
+        }
+    }
+}
+
+const PROTOCOL_KEYS: [&str; 5] = [
+    "protocol.max_angle_deg",
+    "protocol.start_angle_deg",
+    "protocol.angle_ramp_steps",
+    "protocol.keep",
+    "protocol.noise_sigma",
+];
+
+impl TrainProtocol {
+    /// Checks the ranges: angles in [0, 90] degrees, keep in (0, 1], sigma in [0, 0.1].
+    pub fn check(&self) -> Result<(), PoseError> {
+        let bad = |what: &str, v: String, limit: &str| {
+            Err(PoseError::Input(format!(
+                "training protocol: {what} {v} must be {limit}"
+            )))
+        };
+        for (what, a) in [
+            ("max angle", self.max_angle_deg),
+            ("start angle", self.start_angle_deg),
+        ] {
+            if !(a.is_finite() && (0.0..=90.0).contains(&a)) {
+                return bad(what, format!("{a} deg"), "in [0, 90] degrees");
+            }
+        }
+        if !(self.keep.is_finite() && self.keep > 0.0 && self.keep <= 1.0) {
+            return bad("keep", self.keep.to_string(), "in (0, 1]");
+        }
+        if !(self.noise_sigma.is_finite() && (0.0..=0.1).contains(&self.noise_sigma)) {
+            return bad("noise sigma", self.noise_sigma.to_string(), "in [0, 0.1]");
+        }
+        Ok(())
+    }
+
+    /// Rotation limit (degrees about each axis) of the pair of optimiser step `step`.
+    pub fn angle_at(&self, step: u64) -> f64 {
+        if step >= self.angle_ramp_steps {
+            return self.max_angle_deg;
+        }
+        let f = step as f64 / self.angle_ramp_steps as f64;
+        self.start_angle_deg + (self.max_angle_deg - self.start_angle_deg) * f
+    }
+
+    /// The generator's settings for step `step` (everything else as the evaluation protocol).
+    pub fn pose_config(&self, step: u64) -> rcp_sim::PoseConfig {
+        rcp_sim::PoseConfig {
+            max_angle_deg: self.angle_at(step),
+            keep: self.keep,
+            noise_sigma: self.noise_sigma,
+            ..rcp_sim::PoseConfig::default()
+        }
+    }
+
+    /// Whether step `step` already draws from the evaluation protocol.
+    pub fn is_full_at(&self, step: u64) -> bool {
+        self.pose_config(step) == rcp_sim::PoseConfig::default()
+    }
+
+    pub fn to_metadata(&self) -> Vec<(String, String)> {
+        let v = [
+            self.max_angle_deg.to_string(),
+            self.start_angle_deg.to_string(),
+            self.angle_ramp_steps.to_string(),
+            self.keep.to_string(),
+            self.noise_sigma.to_string(),
+        ];
+        PROTOCOL_KEYS
+            .iter()
+            .zip(v)
+            .map(|(k, v)| (k.to_string(), v))
+            .collect()
+    }
+
+    /// From checkpoint metadata; keys that are absent keep the full protocol's value.
+    pub fn from_metadata(md: &HashMap<String, String>) -> Result<Self, PoseError> {
+        fn get<T: std::str::FromStr>(
+            md: &HashMap<String, String>,
+            key: &str,
+            default: T,
+        ) -> Result<T, PoseError> {
+            match md.get(key) {
+                None => Ok(default),
+                Some(v) => v.parse().map_err(|_| PoseError::Metadata {
+                    key: key.into(),
+                    problem: format!("cannot parse `{v}`"),
+                }),
+            }
+        }
+        let d = Self::default();
+        let p = Self {
+            max_angle_deg: get(md, PROTOCOL_KEYS[0], d.max_angle_deg)?,
+            start_angle_deg: get(md, PROTOCOL_KEYS[1], d.start_angle_deg)?,
+            angle_ramp_steps: get(md, PROTOCOL_KEYS[2], d.angle_ramp_steps)?,
+            keep: get(md, PROTOCOL_KEYS[3], d.keep)?,
+            noise_sigma: get(md, PROTOCOL_KEYS[4], d.noise_sigma)?,
+        };
+        p.check().map_err(|e| PoseError::Metadata {
+            key: "protocol.*".into(),
+            problem: e.to_string(),
+        })?;
+        Ok(p)
+    }
+}
 
 pub struct Trainer {
     pub net: RcpPoseNet,
@@ -26,6 +159,9 @@ pub struct Trainer {
     /// plus that of the initial flow at the internal level) added to the pose losses. Stored in
     /// the checkpoint's metadata (`matching_weight`; absent = 0, the runs before it existed).
     pub matching_weight: f64,
+    /// How the training pairs are drawn; see [`TrainProtocol`] (set with
+    /// [`Trainer::with_protocol`], restored by [`Trainer::resume`]).
+    pub protocol: TrainProtocol,
 }
 
 /// Metadata key of [`Trainer::matching_weight`] in checkpoints.
@@ -45,6 +181,13 @@ pub struct StepOutcome {
     pub grad_norm: f64,
     /// the correspondence loss (unweighted; 0 when its weight is 0)
     pub matching: f64,
+    /// loss of the initial pose alone
+    pub initial: f64,
+    /// what the identity pose would score (the mean distance the true pose moves the source)
+    pub identity: f64,
+    /// gradient norm of each top-level block (`feature_extraction`, `gru`, ...; the pose
+    /// head's layers apart), name order
+    pub block_grad_norms: Vec<(String, f64)>,
 }
 
 pub fn transform_of(pair: &PosePair) -> Result<RigidTransform, PoseError> {
@@ -74,7 +217,15 @@ impl Trainer {
             varmap,
             opt,
             matching_weight,
+            protocol: TrainProtocol::default(),
         })
+    }
+
+    /// Draws the training pairs from `protocol` instead of the full protocol.
+    pub fn with_protocol(mut self, protocol: TrainProtocol) -> Result<Self, PoseError> {
+        protocol.check()?;
+        self.protocol = protocol;
+        Ok(self)
     }
 
     /// From a checkpoint written by [`Trainer::save_checkpoint`] (or plain weights: fresh
@@ -105,11 +256,13 @@ impl Trainer {
                     problem: format!("`{v}` is not a finite number >= 0"),
                 })?,
         };
+        let protocol = TrainProtocol::from_metadata(&w.metadata)?;
         Ok(Self {
             net,
             varmap,
             opt,
             matching_weight,
+            protocol,
         })
     }
 
@@ -135,6 +288,7 @@ impl Trainer {
         let mut md = extra.clone();
         md.insert("step".into(), self.step_count().to_string());
         md.insert(MATCHING_WEIGHT_KEY.into(), self.matching_weight.to_string());
+        md.extend(self.protocol.to_metadata());
         save_tensors(t, self.net.config(), path, &md)
     }
 
@@ -177,27 +331,73 @@ impl Trainer {
         }
         let loss = total.to_scalar::<f32>()? as f64;
         let last = losses.last().expect("a loss").to_scalar::<f32>()? as f64;
+        let initial = losses[0].to_scalar::<f32>()? as f64;
+        let identity =
+            crate::net::mean_distance(&src, &truth.apply(&src)?)?.to_scalar::<f32>()? as f64;
         if !loss.is_finite() {
             return Err(PoseError::Input(format!("non-finite loss {loss}")));
         }
         let grads = total.backward()?;
+        let block_grad_norms = self.block_grad_norms(&grads)?;
         let grad_norm = self.opt.step(&grads, lr, clip)?.grad_norm;
         Ok(StepOutcome {
             loss,
             last,
             grad_norm,
             matching: matching_loss,
+            initial,
+            identity,
+            block_grad_norms,
         })
+    }
+
+    /// Gradient norm per top-level block (first component of the variable name).
+    fn block_grad_norms(
+        &self,
+        grads: &candle_core::backprop::GradStore,
+    ) -> Result<Vec<(String, f64)>, PoseError> {
+        let data = self.varmap.data().lock().expect("VarMap mutex");
+        let mut sq: std::collections::BTreeMap<String, f64> = Default::default();
+        for (name, var) in data.iter() {
+            // the pose head's two layers apart: a dead ReLU layer shows as pose_head.0 = 0
+            let parts: Vec<&str> = name.split('.').collect();
+            let block = if parts[0] == "pose_head" && parts.len() > 2 {
+                format!("{}.{}", parts[0], parts[1])
+            } else {
+                parts[0].to_string()
+            };
+            let e = sq.entry(block).or_insert(0.0);
+            if let Some(g) = grads.get(var.as_tensor()) {
+                *e += g
+                    .to_dtype(DType::F64)?
+                    .sqr()?
+                    .sum_all()?
+                    .to_scalar::<f64>()?;
+            }
+        }
+        Ok(sq.into_iter().map(|(k, v)| (k, v.sqrt())).collect())
     }
 }
 
-/// Training pair number `index` of the run seeded with `seed` (deterministic, so a resumed
-/// run sees the pairs it would have seen).
+/// Training pair number `index` of the run seeded with `seed` under the full protocol
+/// (deterministic, so a resumed run sees the pairs it would have seen).
 pub fn training_pair(seed: u64, index: u64) -> PosePair {
-    generate_pose_pair(
+    training_pair_with(seed, index, &TrainProtocol::default())
+}
+
+/// Training pair number `index` drawn with `protocol` at step `index`. With the default
+/// protocol it is the pair [`training_pair`] always gave (same generator seed and settings).
+pub fn training_pair_with(seed: u64, index: u64, protocol: &TrainProtocol) -> PosePair {
+    let cfg = SimConfig {
+        pose: protocol.pose_config(index),
+        ..SimConfig::default()
+    };
+    generate_pose_detail(
         ShapeSplit::Train,
         seed.wrapping_mul(1_000_003).wrapping_add(index),
+        &cfg,
     )
+    .pair
 }
 
 /// Errors of the network on `count` validation pairs (seeds `seed..seed+count`).
@@ -207,20 +407,142 @@ pub fn validate(
     count: usize,
     seed: u64,
 ) -> Result<(Summary, Vec<PairErrors>), PoseError> {
+    let (last, _, errs) = validate_with(
+        net,
+        iterations,
+        count,
+        seed,
+        &rcp_sim::PoseConfig::default(),
+        Mode::Eval,
+    )?;
+    Ok((last, errs))
+}
+
+/// Errors on `count` validation pairs drawn with `pose` (seeds `seed..seed+count`): the last
+/// pose's summary, the initial pose's summary, and the last pose's per-pair errors. `mode`:
+/// [`Mode::Eval`] (batch norms from the running estimates, what the daemon does by default) or
+/// [`Mode::EvalInputStats`] (each cloud's own statistics, what batch-1 training sees).
+pub fn validate_with(
+    net: &RcpPoseNet,
+    iterations: usize,
+    count: usize,
+    seed: u64,
+    pose: &rcp_sim::PoseConfig,
+    mode: Mode,
+) -> Result<(Summary, Summary, Vec<PairErrors>), PoseError> {
+    let cfg = SimConfig {
+        pose: pose.clone(),
+        ..SimConfig::default()
+    };
     let mut errs = Vec::with_capacity(count);
+    let mut initial = Vec::with_capacity(count);
     for i in 0..count as u64 {
-        let pair = generate_pose_pair(ShapeSplit::Validation, seed + i);
+        let pair = generate_pose_detail(ShapeSplit::Validation, seed + i, &cfg).pair;
         let truth = transform_of(&pair)?;
-        let out = net.forward(&pair.src, &pair.tgt, iterations, Mode::Eval)?;
+        let out = net.forward(&pair.src, &pair.tgt, iterations, mode)?;
         let pred = out.poses.last().expect("a pose").to_rigid()?;
         errs.push(pair_errors(&pred, &truth));
+        initial.push(pair_errors(&out.poses[0].to_rigid()?, &truth));
     }
-    Ok((summarise(&errs), errs))
+    Ok((summarise(&errs), summarise(&initial), errs))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rcp_sim::generate_pose_pair;
+
+    /// The generator's per-axis angles (degrees): it builds R = Rx(ax) Ry(ay) Rz(az), so R^T =
+    /// Rz(-az) Ry(-ay) Rx(-ax) is nalgebra's roll-pitch-yaw of (-ax, -ay, -az).
+    fn axis_angles(pair: &PosePair) -> [f64; 3] {
+        let t = transform_of(pair).unwrap();
+        let (r, p, y) = t.rotation.inverse().euler_angles();
+        [-r, -p, -y].map(f64::to_degrees)
+    }
+
+    #[test]
+    fn protocol_ramps_the_angle_linearly_and_stays_at_the_maximum() {
+        let p = TrainProtocol {
+            start_angle_deg: 10.0,
+            angle_ramp_steps: 1000,
+            ..TrainProtocol::default()
+        };
+        assert_eq!(p.angle_at(0), 10.0);
+        assert!((p.angle_at(500) - 27.5).abs() < 1e-12);
+        assert_eq!(p.angle_at(1000), 45.0);
+        assert_eq!(p.angle_at(50_000), 45.0);
+        assert!(!p.is_full_at(999) && p.is_full_at(1000));
+        // no ramp: the maximum from the first step, i.e. the evaluation protocol
+        assert!(TrainProtocol::default().is_full_at(0));
+        for bad in [
+            TrainProtocol {
+                max_angle_deg: 91.0,
+                ..p.clone()
+            },
+            TrainProtocol {
+                start_angle_deg: f64::NAN,
+                ..p.clone()
+            },
+            TrainProtocol {
+                keep: 0.0,
+                ..p.clone()
+            },
+            TrainProtocol {
+                noise_sigma: -0.1,
+                ..p.clone()
+            },
+        ] {
+            assert!(bad.check().is_err(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn training_pairs_follow_the_schedule() {
+        let p = TrainProtocol {
+            start_angle_deg: 5.0,
+            angle_ramp_steps: 100,
+            keep: 1.0,
+            noise_sigma: 0.0,
+            ..TrainProtocol::default()
+        };
+        let mut largest_early = 0.0f64;
+        for step in 0..6 {
+            let pair = training_pair_with(3, step, &p);
+            let a = axis_angles(&pair);
+            let limit = p.angle_at(step);
+            assert!(
+                a.iter().all(|x| x.abs() <= limit + 1e-6),
+                "step {step}: {a:?} > {limit}"
+            );
+            largest_early = a.iter().fold(largest_early, |m, x| m.max(x.abs()));
+            // keep 1.0, no noise: every base point, exactly moved
+            assert_eq!(pair.src.len(), 2048);
+            assert_eq!(pair.tgt.len(), 2048);
+        }
+        let mut largest_late = 0.0f64;
+        for step in 100..106 {
+            let a = axis_angles(&training_pair_with(3, step, &p));
+            largest_late = a.iter().fold(largest_late, |m, x| m.max(x.abs()));
+            assert!(a.iter().all(|x| x.abs() <= 45.0 + 1e-6));
+        }
+        assert!(largest_late > 10.0, "{largest_late}");
+        // no noise: the source is an exact subset of the target moved back
+        let d = rcp_sim::generate_pose_detail(
+            ShapeSplit::Train,
+            3u64.wrapping_mul(1_000_003),
+            &SimConfig {
+                pose: p.pose_config(0),
+                ..SimConfig::default()
+            },
+        );
+        assert_eq!(d.pair.src[0], d.base[d.src_index[0] as usize]);
+        // the default protocol keeps the pairs of the runs before it existed
+        let old = generate_pose_pair(ShapeSplit::Train, 7u64.wrapping_mul(1_000_003) + 42);
+        let new = training_pair_with(7, 42, &TrainProtocol::default());
+        assert_eq!(old.src, new.src);
+        assert_eq!(old.tgt, new.tgt);
+        assert_eq!(new.src.len(), 1434);
+    }
 
     /// A small pair (256 points) of the training split, cropped like the real ones.
     fn tiny_pair() -> PosePair {
@@ -343,20 +665,35 @@ mod tests {
 
     #[test]
     fn checkpoint_resume_continues_the_step() {
-        let mut tr = Trainer::new(
+        let tr = Trainer::new(
             &PoseConfig::training_start(),
             2,
             AdamWConfig::default(),
             0.3,
         )
         .unwrap();
-        tr.step(&tiny_pair(), 0, 1e-3, None).unwrap();
+        let protocol = TrainProtocol {
+            start_angle_deg: 10.0,
+            angle_ramp_steps: 700,
+            keep: 1.0,
+            noise_sigma: 0.0,
+            ..TrainProtocol::default()
+        };
+        let mut tr = tr.with_protocol(protocol.clone()).unwrap();
+        let o = tr.step(&tiny_pair(), 0, 1e-3, None).unwrap();
+        assert!(o.identity > o.initial * 0.1 && o.identity.is_finite());
+        assert!(
+            o.block_grad_norms
+                .iter()
+                .any(|(n, g)| n == "feature_matching" && *g > 0.0)
+        );
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("ck.safetensors");
         tr.save_checkpoint(&path, &HashMap::new()).unwrap();
         let back = Trainer::resume(&path, AdamWConfig::default()).unwrap();
         assert_eq!(back.step_count(), 1);
         assert_eq!(back.matching_weight, 0.3);
+        assert_eq!(back.protocol, protocol);
         assert!(back.net.config().blocks.gated_matching);
         assert!(Trainer::new(&PoseConfig::default(), 2, AdamWConfig::default(), -1.0).is_err());
         let a = varmap_tensors(&tr.varmap);

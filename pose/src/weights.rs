@@ -56,6 +56,15 @@ fn config_metadata(cfg: &PoseConfig) -> Vec<(String, String)> {
         ("gated_matching".into(), b.gated_matching.to_string()),
         ("residual_scale".into(), cfg.residual_scale.to_string()),
         ("internal_divisor".into(), cfg.internal_divisor.to_string()),
+        ("leaky_head".into(), cfg.leaky_head.to_string()),
+        (
+            "residual_about_centroid".into(),
+            cfg.residual_about_centroid.to_string(),
+        ),
+        (
+            "inference_input_stats".into(),
+            cfg.inference_input_stats.to_string(),
+        ),
     ]
 }
 
@@ -87,6 +96,9 @@ fn config_from_metadata(md: &HashMap<String, String>) -> Result<PoseConfig, Pose
         },
         residual_scale: parse(md, "residual_scale", d.residual_scale)?,
         internal_divisor: parse(md, "internal_divisor", d.internal_divisor)?,
+        leaky_head: parse(md, "leaky_head", d.leaky_head)?,
+        residual_about_centroid: parse(md, "residual_about_centroid", d.residual_about_centroid)?,
+        inference_input_stats: parse(md, "inference_input_stats", d.inference_input_stats)?,
     })
 }
 
@@ -298,6 +310,26 @@ pub fn new_trainable(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn training_start_options_round_trip_and_choose_the_inference_mode() {
+        let dir = tempfile::tempdir().unwrap();
+        for (cfg, mode) in [
+            (
+                PoseConfig::training_start(),
+                rcp_model::Mode::EvalInputStats,
+            ),
+            (PoseConfig::default(), rcp_model::Mode::Eval),
+        ] {
+            let (_, vm) = new_trainable(&cfg, 5, DType::F32).unwrap();
+            let path = dir.path().join("w.safetensors");
+            save_pose_weights(&vm, &cfg, &path, &HashMap::new()).unwrap();
+            let w = read_pose_weights(&read_file(&path).unwrap(), false).unwrap();
+            assert_eq!(w.config, cfg);
+            let est = crate::RcpPoseEstimator::from_safetensors(&path).unwrap();
+            assert_eq!(est.mode(), mode);
+        }
+    }
 
     #[test]
     fn weights_round_trip_bit_exact() {

@@ -12,7 +12,7 @@ use crate::mesh;
 use crate::shapes::{Family, TRAIN_FAMILIES, VALIDATION_FAMILIES};
 use crate::{MeshLibrary, ShapeSplit};
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct PoseConfig {
     pub points: usize,
     pub keep: f32,

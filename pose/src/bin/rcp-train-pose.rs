@@ -4,9 +4,10 @@
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
+use rcp_model::Mode;
 use rcp_pose::PoseConfig;
 use rcp_pose::optim::AdamWConfig;
-use rcp_pose::train::{Trainer, training_pair, validate};
+use rcp_pose::train::{TrainProtocol, Trainer, training_pair_with, validate_with};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::PathBuf;
@@ -76,6 +77,31 @@ struct Args {
     /// Also write weights only (no optimiser state) here at every checkpoint
     #[arg(long)]
     export: Option<PathBuf>,
+    /// New runs: final rotation limit of the training pairs, degrees about each axis
+    /// [default: 45, the evaluation protocol]. Stored in the checkpoint.
+    #[arg(long)]
+    max_angle_deg: Option<f64>,
+    /// New runs: rotation limit at step 0, ramped linearly to --max-angle-deg over
+    /// --angle-ramp-steps [default: --max-angle-deg, no ramp]. Stored in the checkpoint.
+    #[arg(long)]
+    start_angle_deg: Option<f64>,
+    /// New runs: the absolute step at which the ramp reaches --max-angle-deg [default: 0].
+    /// Stored in the checkpoint.
+    #[arg(long)]
+    angle_ramp_steps: Option<u64>,
+    /// New runs: share of each training cloud kept by the random plane [default: 0.7].
+    /// Stored in the checkpoint.
+    #[arg(long)]
+    keep: Option<f32>,
+    /// New runs: sigma of the training pairs' Gaussian noise [default: 0.01]. Stored in the
+    /// checkpoint.
+    #[arg(long)]
+    noise_sigma: Option<f32>,
+    /// Validation (curve.csv) with each cloud's own batch-norm statistics (what batch-1
+    /// training sees) even where the run's configuration says running estimates (released
+    /// start; the training start validates with the cloud's own statistics anyway)
+    #[arg(long)]
+    val_bn_batch_stats: bool,
     /// Write the weights of the run's last checkpoint (no optimiser state, what rcpd and
     /// rcp-eval pose read) to this file and exit without training
     #[arg(long, conflicts_with_all = ["resume", "export"])]
@@ -111,9 +137,14 @@ fn main() -> Result<()> {
             rcp_model::MAX_ITERATIONS
         );
     }
-    if args.resume && (args.matching_weight.is_some() || args.released_start) {
+    let protocol_flags = args.max_angle_deg.is_some()
+        || args.start_angle_deg.is_some()
+        || args.angle_ramp_steps.is_some()
+        || args.keep.is_some()
+        || args.noise_sigma.is_some();
+    if args.resume && (args.matching_weight.is_some() || args.released_start || protocol_flags) {
         bail!(
-            "--matching-weight and --released-start set how a run starts and are stored in its checkpoint; they cannot change with --resume"
+            "--matching-weight, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
         );
     }
     let dir = args.runs.join(format!("pose-{}", args.name));
@@ -148,7 +179,17 @@ fn main() -> Result<()> {
             internal_divisor: args.internal_divisor,
             ..start
         };
+        let d = TrainProtocol::default();
+        let max_angle_deg = args.max_angle_deg.unwrap_or(d.max_angle_deg);
+        let protocol = TrainProtocol {
+            max_angle_deg,
+            start_angle_deg: args.start_angle_deg.unwrap_or(max_angle_deg),
+            angle_ramp_steps: args.angle_ramp_steps.unwrap_or(0),
+            keep: args.keep.unwrap_or(d.keep),
+            noise_sigma: args.noise_sigma.unwrap_or(d.noise_sigma),
+        };
         Trainer::new(&cfg, args.seed, adam, args.matching_weight.unwrap_or(0.3))?
+            .with_protocol(protocol)?
     };
     let file = std::fs::OpenOptions::new()
         .create(true)
@@ -175,8 +216,9 @@ fn main() -> Result<()> {
     let mut log = Log { file, bar };
     let start = tr.step_count();
     log.line(&format!(
-        "start step {start} args {args:?} matching_weight {} gated_matching {} threads rayon={:?} candle={:?}",
+        "start step {start} args {args:?} matching_weight {} protocol {:?} gated_matching {} threads rayon={:?} candle={:?}",
         tr.matching_weight,
+        tr.protocol,
         tr.net.config().blocks.gated_matching,
         std::env::var("RAYON_NUM_THREADS").ok(),
         std::env::var("CANDLE_NUM_THREADS").ok()
@@ -184,11 +226,14 @@ fn main() -> Result<()> {
     let t0 = Instant::now();
     let mut last_ck = Instant::now();
     let (mut sum_loss, mut sum_last, mut n_avg) = (0.0, 0.0, 0u64);
+    let (mut sum_initial, mut sum_identity) = (0.0, 0.0);
+    let mut last_blocks: Vec<(String, f64)> = Vec::new();
     let mut step_time = Duration::ZERO;
     let meta = |tr: &Trainer, a: &Args| {
         HashMap::from([
             ("iterations".to_string(), a.iterations.to_string()),
             ("seed".to_string(), a.seed.to_string()),
+            ("run".to_string(), a.name.clone()),
             ("step".to_string(), tr.step_count().to_string()),
         ])
     };
@@ -212,25 +257,31 @@ fn main() -> Result<()> {
         }
         let step = tr.step_count();
         let lr = args.lr * 0.5f64.powi((step / args.lr_halve_every.max(1)) as i32);
-        let pair = training_pair(args.seed, step);
+        let pair = training_pair_with(args.seed, step, &tr.protocol);
         let ts = Instant::now();
         match tr.step(&pair, args.iterations, lr, Some(args.clip)) {
             Ok(o) => {
                 sum_loss += o.loss;
                 sum_last += o.last;
+                sum_initial += o.initial;
+                sum_identity += o.identity;
                 n_avg += 1;
                 log.bar.set_message(format!(
                     "loss {:.4} last {:.4} |g| {:.2}",
                     o.loss, o.last, o.grad_norm
                 ));
+                last_blocks = o.block_grad_norms;
                 if (step + 1) % 10 == 0 {
                     let _ = writeln!(
                         log.file,
-                        "step {} loss {:.5} last {:.5} matching {:.5} grad_norm {:.3} lr {lr:.2e} step_s {:.2}",
+                        "step {} loss {:.5} last {:.5} matching {:.5} initial {:.5} identity {:.5} angle {:.1} grad_norm {:.3} lr {lr:.2e} step_s {:.2}",
                         step + 1,
                         o.loss,
                         o.last,
                         o.matching,
+                        o.initial,
+                        o.identity,
+                        tr.protocol.angle_at(step),
                         o.grad_norm,
                         ts.elapsed().as_secs_f64()
                     );
@@ -247,7 +298,14 @@ fn main() -> Result<()> {
         let s = tr.step_count();
         if s % args.val_every == 0 {
             let tv = Instant::now();
-            let (sum, _) = validate(&tr.net, val_iterations, args.val_count, 0)?;
+            let full = rcp_sim::PoseConfig::default();
+            let val_mode = if args.val_bn_batch_stats {
+                Mode::EvalInputStats
+            } else {
+                tr.net.config().inference_mode()
+            };
+            let (sum, init, _) =
+                validate_with(&tr.net, val_iterations, args.val_count, 0, &full, val_mode)?;
             let n = n_avg.max(1) as f64;
             writeln!(
                 curve,
@@ -273,7 +331,39 @@ fn main() -> Result<()> {
                 step_time.as_secs_f64() / n,
                 tv.elapsed().as_secs_f64()
             ));
+            log.line(&format!(
+                "  step {s}: val initial pose Error(R) {:.3} deg, Error(t) {:.4}; train avg last {:.4} initial {:.4} identity {:.4}; block grad norms {}",
+                init.error_r_deg,
+                init.error_t,
+                sum_last / n,
+                sum_initial / n,
+                sum_identity / n,
+                last_blocks
+                    .iter()
+                    .map(|(b, g)| format!("{b} {g:.3}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+            if !tr.protocol.is_full_at(s) {
+                // the same validation shapes under the current training protocol
+                let now = tr.protocol.pose_config(s);
+                for (what, mode) in [("running", Mode::Eval), ("own", Mode::EvalInputStats)] {
+                    let (cur, cur_init, _) =
+                        validate_with(&tr.net, val_iterations, args.val_count, 0, &now, mode)?;
+                    log.line(&format!(
+                        "  step {s}: val at the training protocol ({:.1} deg, keep {}, sigma {}), {what} BN statistics: Error(R) {:.3} deg (initial {:.3}), Error(t) {:.4} (initial {:.4})",
+                        now.max_angle_deg,
+                        now.keep,
+                        now.noise_sigma,
+                        cur.error_r_deg,
+                        cur_init.error_r_deg,
+                        cur.error_t,
+                        cur_init.error_t
+                    ));
+                }
+            }
             (sum_loss, sum_last, n_avg) = (0.0, 0.0, 0);
+            (sum_initial, sum_identity) = (0.0, 0.0);
             step_time = Duration::ZERO;
         }
         if last_ck.elapsed().as_secs_f64() > args.checkpoint_minutes * 60.0 {
