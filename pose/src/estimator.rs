@@ -92,6 +92,34 @@ impl RcpPoseEstimator {
     }
 }
 
+/// Point-to-point ICP of `src` onto `tgt` (rcp-geom's, default parameters) started from
+/// `start`, e.g. the network's pose: the "network + ICP" pipeline.
+pub fn refine_with_icp(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    start: &RigidTransform,
+) -> Result<RigidTransform, PoseError> {
+    let params = rcp_geom::IcpParams {
+        initial: *start,
+        ..rcp_geom::IcpParams::default()
+    };
+    rcp_geom::icp(src, tgt, &params)
+        .map(|r| r.transform)
+        .map_err(|e| PoseError::Input(format!("ICP refinement: {e}")))
+}
+
+impl RcpPoseEstimator {
+    /// [`RcpPoseEstimator::pose`] refined by [`refine_with_icp`].
+    pub fn pose_refined_by_icp(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+    ) -> Result<RigidTransform, PoseError> {
+        refine_with_icp(src, tgt, &self.pose(src, tgt, iterations)?)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -72,6 +72,9 @@ pub struct PairResult {
     pub icp: PairErrors,
     pub model_ms: f64,
     pub icp_ms: f64,
+    /// the model's pose refined by ICP (`--refine-icp`), and the time of model + ICP
+    pub refined: Option<PairErrors>,
+    pub refined_ms: Option<f64>,
     /// predicted (model) and ICP poses as row-major 4x4
     pub model_pose: [[f64; 4]; 4],
     pub icp_pose: [[f64; 4]; 4],
@@ -85,6 +88,9 @@ pub struct EvalReport {
     pub icp: Summary,
     pub mean_model_ms: f64,
     pub mean_icp_ms: f64,
+    /// ICP started from the model's pose (`--refine-icp`); time = model + ICP
+    pub refined: Option<Summary>,
+    pub mean_refined_ms: Option<f64>,
     /// the model's errors after each iteration (index 0 = initial pose), same forward
     pub per_iteration: Vec<Summary>,
     pub pairs: Vec<PairResult>,
@@ -103,6 +109,28 @@ pub fn evaluate(
     pairs: &[(String, PosePair)],
     iterations: usize,
     pictures: Option<&Path>,
+    progress: impl FnMut(usize),
+) -> Result<EvalReport, PoseError> {
+    evaluate_with(
+        est,
+        weights_name,
+        pairs,
+        iterations,
+        pictures,
+        false,
+        progress,
+    )
+}
+
+/// [`evaluate`], and with `refine_icp` also ICP started from the model's pose (default ICP
+/// parameters otherwise), reported as its own row.
+pub fn evaluate_with(
+    est: &RcpPoseEstimator,
+    weights_name: &str,
+    pairs: &[(String, PosePair)],
+    iterations: usize,
+    pictures: Option<&Path>,
+    refine_icp: bool,
     mut progress: impl FnMut(usize),
 ) -> Result<EvalReport, PoseError> {
     if let Some(dir) = pictures {
@@ -129,6 +157,17 @@ pub fn evaluate(
             .map(|r| r.transform)
             .map_err(|e| PoseError::Input(format!("pair {name}: ICP: {e}")))?;
         let icp_ms = t.elapsed().as_secs_f64() * 1e3;
+        let refined = if refine_icp {
+            let t = Instant::now();
+            let r = crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &pred)
+                .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
+            Some((
+                pair_errors(&r, &truth),
+                model_ms + t.elapsed().as_secs_f64() * 1e3,
+            ))
+        } else {
+            None
+        };
         if let Some(dir) = pictures {
             draw_pair(&dir.join(format!("{name}.png")), pair, &pred)?;
         }
@@ -138,6 +177,8 @@ pub fn evaluate(
             icp: pair_errors(&icp_pose, &truth),
             model_ms,
             icp_ms,
+            refined: refined.map(|r| r.0),
+            refined_ms: refined.map(|r| r.1),
             model_pose: matrix_rows(&pred),
             icp_pose: matrix_rows(&icp_pose),
         });
@@ -151,6 +192,10 @@ pub fn evaluate(
         icp: summarise(&results.iter().map(|r| r.icp).collect::<Vec<_>>()),
         mean_model_ms: results.iter().map(|r| r.model_ms).sum::<f64>() / n,
         mean_icp_ms: results.iter().map(|r| r.icp_ms).sum::<f64>() / n,
+        refined: refine_icp
+            .then(|| summarise(&results.iter().filter_map(|r| r.refined).collect::<Vec<_>>())),
+        mean_refined_ms: refine_icp
+            .then(|| results.iter().filter_map(|r| r.refined_ms).sum::<f64>() / n),
         per_iteration: per_iteration.iter().map(|e| summarise(e)).collect(),
         pairs: results,
     })
@@ -178,6 +223,9 @@ pub fn format_table(r: &EvalReport) -> String {
     out += "|---|---|---|---|---|---|---|---|\n";
     out += &row("RCP pose", &r.model, r.mean_model_ms);
     out += &row("ICP (identity start)", &r.icp, r.mean_icp_ms);
+    if let (Some(s), Some(ms)) = (&r.refined, r.mean_refined_ms) {
+        out += &row("RCP pose + ICP (ICP from the model's pose)", s, ms);
+    }
     out += "\nRCP pose after each iteration (0 = initial pose):\n\n";
     out += "| iteration | Error(R) deg | Error(t) | median Error(R) | median Error(t) |\n|---|---|---|---|---|\n";
     for (k, s) in r.per_iteration.iter().enumerate() {
@@ -224,6 +272,9 @@ pub struct EvalPoseArgs {
     /// Also save the simulated pairs as pair folders here (reusable by other tools)
     #[arg(long)]
     pub save_pairs: Option<PathBuf>,
+    /// Also run ICP started from the model's pose and report it as an extra row
+    #[arg(long)]
+    pub refine_icp: bool,
     /// Batch norms use each cloud's own statistics instead of the running estimates (weights
     /// whose metadata says `inference_input_stats = true` do so without this flag)
     #[arg(long)]
@@ -274,12 +325,13 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
         }
     }
     let bar = indicatif::ProgressBar::new(pairs.len() as u64);
-    let report = evaluate(
+    let report = evaluate_with(
         &est,
         &args.weights.display().to_string(),
         &pairs,
         args.iterations,
         args.pictures.as_deref(),
+        args.refine_icp,
         |i| bar.set_position(i as u64),
     )?;
     bar.finish_and_clear();
@@ -322,6 +374,20 @@ mod tests {
         assert_eq!(r.per_iteration.len(), 2);
         // the last iteration's summary is the model's
         assert_eq!(r.per_iteration[1], r.model);
+        assert!(r.refined.is_none() && !table.contains("RCP pose + ICP"));
+        // --refine-icp: an extra row, each pair's entry is ICP run from the model's pose
+        let rr = evaluate_with(&est, "seeded", &back, 1, None, true, |_| {}).unwrap();
+        assert!(format_table(&rr).contains("RCP pose + ICP"));
+        for (p, (_, pair)) in rr.pairs.iter().zip(&back) {
+            let start = rcp_geom::RigidTransform::from_matrix(
+                &rcp_geom::nalgebra::Matrix4::from_fn(|i, j| p.model_pose[i][j]),
+            )
+            .unwrap();
+            let want = crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &start).unwrap();
+            let truth = transform_of(pair).unwrap();
+            assert_eq!(p.refined, Some(pair_errors(&want, &truth)));
+        }
+        assert_eq!(rr.refined.unwrap().pairs, 2);
         // an empty folder is a clear error
         let empty = tempfile::tempdir().unwrap();
         assert!(load_pairs(&PairSource::Folders(empty.path().to_path_buf())).is_err());
