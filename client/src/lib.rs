@@ -87,7 +87,9 @@ pub struct ClientOptions {
 impl Default for ClientOptions {
     fn default() -> Self {
         ClientOptions {
-            timeout: Duration::from_secs(5),
+            // The default estimator (the RCP network) takes seconds at the largest clouds
+            // and iteration counts, plus queueing behind other clients.
+            timeout: Duration::from_secs(30),
             spin: Duration::from_micros(200),
         }
     }

@@ -66,7 +66,12 @@ pub fn kabsch(
     // Collinear (or coincident) sources leave a rotation about their line undetermined.
     let ev = spread.symmetric_eigenvalues();
     let mut ev: Vec<f64> = ev.iter().copied().collect();
-    ev.sort_by(|a, b| b.partial_cmp(a).unwrap());
+    if !(ev.iter().all(|e| e.is_finite()) && h.iter().all(|x| x.is_finite())) {
+        return Err(GeomError::Degenerate(
+            "the points' spread is not finite (coordinates too large)".into(),
+        ));
+    }
+    ev.sort_by(|a, b| b.total_cmp(a));
     if ev[0] <= 1e-18 || ev[1] <= 1e-10 * ev[0] {
         return Err(GeomError::Degenerate(
             "source points are collinear or coincident; rotation is not determined".into(),
@@ -108,6 +113,23 @@ mod tests {
         let dst = truth.apply_all(&src);
         let est = kabsch(&src, &dst, None).unwrap();
         assert!((est.matrix() - truth.matrix()).abs().max() < 1e-5);
+    }
+
+    #[test]
+    fn coordinates_near_f32_overflow_are_an_error_not_a_panic() {
+        let src = [
+            [3.0e38, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [0.0, 0.0, 1.0],
+            [-3.0e38, 1.0, 1.0],
+        ];
+        let dst = [
+            [3.0e38, 1.0, 0.0],
+            [0.0, 2.0, 0.0],
+            [0.0, 1.0, 1.0],
+            [3.0e38, 2.0, 1.0],
+        ];
+        assert!(kabsch(&src, &dst, None).is_err());
     }
 
     #[test]

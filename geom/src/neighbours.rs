@@ -84,8 +84,14 @@ impl KnnIndex {
                     .query(q)
                     .nearest_n::<SquaredEuclidean<f32>>(kk)
                     .execute();
+                // kiddo finds nothing when every distance overflows f32: no neighbour then.
+                let Some(last) = found.len().checked_sub(1) else {
+                    ic.fill(0);
+                    dc.fill(f32::INFINITY);
+                    return;
+                };
                 for j in 0..k {
-                    let r = &found[j.min(found.len() - 1)];
+                    let r = &found[j.min(last)];
                     ic[j] = r.item;
                     dc[j] = r.distance;
                 }
@@ -185,12 +191,18 @@ impl GridIndex {
         let max_cells = 4 * n + 64;
         let mut dims;
         loop {
+            // In f64 and clamped per axis, so huge extents cannot wrap the cell count.
+            let axis = |e: f32| {
+                (f64::from(e) / f64::from(cell))
+                    .floor()
+                    .min(max_cells as f64)
+            };
             dims = [
-                ((ext[0] / cell).floor() as usize + 1).max(1),
-                ((ext[1] / cell).floor() as usize + 1).max(1),
-                ((ext[2] / cell).floor() as usize + 1).max(1),
+                axis(ext[0]) as usize + 1,
+                axis(ext[1]) as usize + 1,
+                axis(ext[2]) as usize + 1,
             ];
-            if dims[0] * dims[1] * dims[2] <= max_cells {
+            if dims[0].saturating_mul(dims[1]).saturating_mul(dims[2]) <= max_cells {
                 break;
             }
             cell *= 1.25;
@@ -565,6 +577,39 @@ mod tests {
             GridIndex::new(&pts).knn(&qs, 8),
             knn_brute_force(&pts, &qs, 8)
         );
+    }
+
+    #[test]
+    fn huge_extents_neither_wrap_the_grid_nor_lose_neighbours() {
+        // A dense cluster and a few points far out: per-axis cell counts near 2^63 would wrap
+        // a plain usize product.
+        let mut pts = random_cloud(300, 11);
+        pts.extend([
+            [9.0e18, 0.0, 0.0],
+            [0.0, -9.0e18, 1.0],
+            [3.0e38, 3.0e38, -3.0e38],
+        ]);
+        let qs = random_cloud(40, 12);
+        assert_eq!(
+            GridIndex::new(&pts).knn(&qs, 8),
+            knn_brute_force(&pts, &qs, 8)
+        );
+        // Thin clouds of every length whose squared distances stay finite (beyond that, ties
+        // of infinite distances make the order arbitrary).
+        for e in 10..19 {
+            for m in [1.0f32, 2.5, 5.0] {
+                let len = m * 10f32.powi(e);
+                let mut line: Vec<[f32; 3]> = (0..40)
+                    .map(|i| [len * i as f32 / 40.0, (i % 2) as f32, 0.0])
+                    .collect();
+                line.push([0.0, 2.0, 1.0]);
+                assert_eq!(
+                    GridIndex::new(&line).knn(&line[..10], 4),
+                    knn_brute_force(&line, &line[..10], 4),
+                    "length {len:e}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -40,6 +40,7 @@ pub const DETAIL_LEN: usize = 128;
 pub const NAME_LEN: usize = 24;
 /// Number of error-code slots counted by [`ServiceStats::errors_by_code`].
 pub const ERROR_SLOTS: usize = 16;
+const _: () = assert!(ErrorCode::ALL.len() <= ERROR_SLOTS);
 
 /// Request flag bits; every other bit must be zero (a reserved bit set is refused, so a newer
 /// client cannot silently get old behaviour).
@@ -118,10 +119,12 @@ pub enum ErrorCode {
     Internal = 11,
     /// The daemon is shutting down and did not run the request.
     ShuttingDown = 12,
+    /// A coordinate's magnitude exceeds [`MAX_ABS_COORDINATE`].
+    CoordinateOutOfRange = 13,
 }
 
 impl ErrorCode {
-    pub const ALL: [ErrorCode; 13] = [
+    pub const ALL: [ErrorCode; 14] = [
         ErrorCode::Ok,
         ErrorCode::UnsupportedVersion,
         ErrorCode::UnknownTask,
@@ -135,6 +138,7 @@ impl ErrorCode {
         ErrorCode::EstimatorFailed,
         ErrorCode::Internal,
         ErrorCode::ShuttingDown,
+        ErrorCode::CoordinateOutOfRange,
     ];
 
     pub fn from_u32(value: u32) -> Option<ErrorCode> {
@@ -157,6 +161,7 @@ impl ErrorCode {
             ErrorCode::EstimatorFailed => "estimator_failed",
             ErrorCode::Internal => "internal",
             ErrorCode::ShuttingDown => "shutting_down",
+            ErrorCode::CoordinateOutOfRange => "coordinate_out_of_range",
         }
     }
 }
@@ -519,27 +524,42 @@ pub fn split_clouds<'a>(
     points.split_at(shape.source_points.min(points.len()))
 }
 
-/// Refuses a cloud holding a NaN or infinite coordinate, naming the cloud and the point.
+/// Largest accepted coordinate magnitude, metres. Far beyond any sensor's range in a local
+/// frame, small enough that squared distances, centroids and voxel-grid extents of two such
+/// clouds stay far from f32 overflow (f32 has about 0.06 m resolution at this magnitude).
+pub const MAX_ABS_COORDINATE: f32 = 1.0e6;
+
+/// Refuses a cloud holding a NaN or infinite coordinate, or one beyond
+/// [`MAX_ABS_COORDINATE`], naming the cloud and the point.
 pub fn check_points(which: &str, points: &[[f32; 3]]) -> Result<(), ProtoError> {
-    // A branch-free reduction first (vectorises); only a failing cloud is searched for the index.
-    let all_finite = points.iter().fold(true, |ok, p| {
-        ok & p[0].is_finite() & p[1].is_finite() & p[2].is_finite()
+    // A branch-free reduction first (vectorises); only a failing cloud is searched for the
+    // index. NaN fails `<=`, so one comparison catches NaN, infinities and huge values.
+    let in_range = |c: f32| c.abs() <= MAX_ABS_COORDINATE;
+    let all_ok = points.iter().fold(true, |ok, p| {
+        ok & in_range(p[0]) & in_range(p[1]) & in_range(p[2])
     });
-    if all_finite {
+    if all_ok {
         return Ok(());
     }
     let (index, p) = points
         .iter()
         .enumerate()
-        .find(|(_, p)| !p.iter().all(|c| c.is_finite()))
-        .expect("a non-finite point exists");
-    Err(ProtoError::new(
-        ErrorCode::NonFiniteCoordinate,
-        format!(
-            "{which} point {index} is ({}, {}, {}); coordinates must be finite",
-            p[0], p[1], p[2]
-        ),
-    ))
+        .find(|(_, p)| !p.iter().all(|&c| in_range(c)))
+        .expect("a point out of range exists");
+    let coords = format!("({}, {}, {})", p[0], p[1], p[2]);
+    Err(if p.iter().all(|c| c.is_finite()) {
+        ProtoError::new(
+            ErrorCode::CoordinateOutOfRange,
+            format!(
+                "{which} point {index} is {coords}; coordinates must be within +-{MAX_ABS_COORDINATE:e} m"
+            ),
+        )
+    } else {
+        ProtoError::new(
+            ErrorCode::NonFiniteCoordinate,
+            format!("{which} point {index} is {coords}; coordinates must be finite"),
+        )
+    })
 }
 
 /// Both clouds of a request through [`check_points`].
@@ -637,6 +657,20 @@ mod tests {
         assert!(e.detail.starts_with("target point 1"), "{}", e.detail);
         assert!(check_points("source", &[[f32::INFINITY, 0.0, 0.0]]).is_err());
         assert!(check_points("source", &pts[..1]).is_ok());
+    }
+
+    #[test]
+    fn huge_coordinates_are_refused_by_their_own_code() {
+        let edge = [[MAX_ABS_COORDINATE, -MAX_ABS_COORDINATE, 0.0]];
+        assert!(check_points("source", &edge).is_ok());
+        let pts = [[0.0, 1.0, 2.0], [1.0, 2.0, 3.0], [0.0, 0.0, -3.0e38]];
+        let e = check_points("source", &pts).unwrap_err();
+        assert_eq!(e.code, ErrorCode::CoordinateOutOfRange);
+        assert!(e.detail.starts_with("source point 2"), "{}", e.detail);
+        assert!(e.detail.contains("1e6"), "{}", e.detail);
+        // NaN next to a huge value: the first bad point decides
+        let e = check_points("target", &[[f32::NAN, 2.0e6, 0.0]]).unwrap_err();
+        assert_eq!(e.code, ErrorCode::NonFiniteCoordinate);
     }
 
     #[test]

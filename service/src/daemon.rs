@@ -24,9 +24,9 @@ use rcp_proto::{
     ErrorCode, Limits, ProtoError, RequestHeader, RequestShape, ResponseHeader, ServiceInfo,
     ServiceStats, StageTimings, Task,
 };
-use tracing::{debug, info, info_span, warn};
+use tracing::{debug, error, info, info_span, warn};
 
-use crate::estimator::{self, Estimator, EstimatorKind, EstimatorOptions};
+use crate::estimator::{self, Estimate, Estimator, EstimatorKind, EstimatorOptions};
 use crate::scheduler::{Admission, FairQueue};
 
 type Request = ActiveRequest<Ipc, [f32], RequestHeader, [f32], ResponseHeader>;
@@ -40,11 +40,9 @@ pub struct DaemonConfig {
     pub estimator_options: EstimatorOptions,
     pub max_points: u32,
     pub workers: usize,
-    /// Threads of each worker's own rayon pool, inside which it runs the estimator; `None`:
-    /// no pool of its own, the estimator runs on rayon's global pool, shared by all workers
-    /// (the behaviour before the flag existed). See [`set_candle_thread_env`] for the part of
-    /// candle that a per-thread pool cannot reach.
-    pub worker_threads: Option<usize>,
+    /// Threads of each worker's own rayon pool, inside which it runs the estimator. See
+    /// [`set_candle_thread_env`] for the part of candle that a per-worker pool cannot reach.
+    pub worker_threads: usize,
     pub queue_capacity: usize,
     pub max_clients: usize,
     pub max_in_flight_per_client: usize,
@@ -53,6 +51,9 @@ pub struct DaemonConfig {
     /// How often dead clients' resources are reclaimed.
     pub cleanup_interval: Duration,
 }
+
+/// Longest busy-poll (`--spin-us`): beyond a second, blocking costs nothing measurable.
+pub const MAX_SPIN: Duration = Duration::from_secs(1);
 
 /// Most threads a worker's rayon pool may have (`--worker-threads`).
 pub const MAX_WORKER_THREADS: usize = 64;
@@ -182,6 +183,28 @@ pub fn run(
     on_ready: impl FnOnce(&ServiceInfo),
 ) -> Result<(), DaemonError> {
     validate(config)?;
+    let estimator = estimator::build(config.estimator, &config.estimator_options)?;
+    run_with(config, estimator, stop, on_ready)
+}
+
+/// [`run`] with an estimator built by the caller (`config.estimator` and its options are not
+/// used): the seam for estimators outside [`EstimatorKind`], and for tests.
+pub fn run_with(
+    config: &DaemonConfig,
+    estimator: Arc<dyn Estimator>,
+    stop: Arc<AtomicBool>,
+    on_ready: impl FnOnce(&ServiceInfo),
+) -> Result<(), DaemonError> {
+    validate(config)?;
+    if let Some((lo, hi)) = estimator.point_range()
+        && config.max_points > hi
+    {
+        return Err(DaemonError::Setting(format!(
+            "--max-points {} exceeds what the {} estimator accepts ({lo}..={hi} points per cloud)",
+            config.max_points,
+            estimator.name()
+        )));
+    }
     let settings = ServiceSettings {
         max_clients: config.max_clients,
         max_in_flight_per_client: config.max_in_flight_per_client,
@@ -218,14 +241,9 @@ pub fn run(
             .map_err(|e| DaemonError::Transport(format!("cannot create reply notifier: {e:?}")))
     };
 
-    let estimator = estimator::build(config.estimator, &config.estimator_options)?;
     let pools = worker_pools(config)?;
-    // Warm up on a worker's pool when there are any, so rayon's global pool (unused then)
-    // never starts its threads.
-    let (warmed, warm_time) = estimator::timed(|| match pools.first() {
-        Some(pool) => pool.install(|| estimator.warm_up()),
-        None => estimator.warm_up(),
-    });
+    // Warm up on a worker's pool, so rayon's global pool (unused) never starts its threads.
+    let (warmed, warm_time) = estimator::timed(|| pools[0].install(|| estimator.warm_up()));
     warmed.map_err(|e| DaemonError::Estimator(estimator::BuildError::WarmUp(e)))?;
 
     let info = ServiceInfo {
@@ -249,16 +267,14 @@ pub fn run(
 
     let queue = Arc::new(FairQueue::<Job>::new(config.queue_capacity));
     let mut workers: Vec<JoinHandle<()>> = Vec::with_capacity(config.workers);
-    let mut pools = pools.into_iter();
-    for index in 0..config.workers {
+    for (index, pool) in pools.into_iter().enumerate() {
         let notifier = make_notifier()?;
         let jobs = Arc::clone(&queue);
         let shared = Arc::clone(&shared);
-        let pool = pools.next();
         workers.push(
             std::thread::Builder::new()
                 .name(format!("rcpd-worker-{index}"))
-                .spawn(move || worker(&jobs, &shared, &notifier, pool.as_ref()))
+                .spawn(move || worker(&jobs, &shared, &notifier, &pool))
                 .map_err(|e| DaemonError::Setting(format!("cannot spawn worker: {e}")))?,
         );
     }
@@ -286,8 +302,28 @@ pub fn run(
         &stop,
     );
 
-    // Close the queue: workers finish what was accepted, then exit.
-    queue.close();
+    // Close the queue: workers finish the requests they hold; the queued ones are answered
+    // `shutting_down` at once instead of making their clients wait for the whole queue.
+    let queued = queue.close_taking_queued();
+    let refused = queued.len();
+    for job in queued {
+        let header = *job.request.user_header();
+        let error = ProtoError::new(
+            ErrorCode::ShuttingDown,
+            "rcpd is stopping; the request was not run",
+        );
+        reply_error(
+            job.request,
+            &header,
+            &error,
+            job.received,
+            &loop_notifier,
+            &shared,
+        );
+    }
+    if refused > 0 {
+        info!(refused, "queued requests answered shutting_down");
+    }
     for w in workers {
         let _ = w.join();
     }
@@ -298,12 +334,10 @@ pub fn run(
     result
 }
 
-/// One rayon pool of `worker_threads` threads per worker (none without the setting). Threads
-/// are named `rcpd-wI-pool-J` (worker I, thread J) so `top -H` shows whose they are.
+/// One rayon pool of `worker_threads` threads per worker. Threads are named `rcpd-wI-pool-J`
+/// (worker I, thread J) so `top -H` shows whose they are.
 fn worker_pools(config: &DaemonConfig) -> Result<Vec<rayon::ThreadPool>, DaemonError> {
-    let Some(threads) = config.worker_threads else {
-        return Ok(Vec::new());
-    };
+    let threads = config.worker_threads;
     (0..config.workers)
         .map(|index| {
             rayon::ThreadPoolBuilder::new()
@@ -334,12 +368,21 @@ fn validate(config: &DaemonConfig) -> Result<(), DaemonError> {
             config.workers
         ));
     }
-    if let Some(threads) = config.worker_threads
-        && !(1..=MAX_WORKER_THREADS).contains(&threads)
-    {
+    if !(1..=MAX_WORKER_THREADS).contains(&config.worker_threads) {
         return bad(format!(
-            "--worker-threads {threads} is out of range 1..={MAX_WORKER_THREADS}"
+            "--worker-threads {} is out of range 1..={MAX_WORKER_THREADS}",
+            config.worker_threads
         ));
+    }
+    if config.spin > MAX_SPIN {
+        return bad(format!(
+            "--spin-us {} exceeds {} (one busy-polling core for a whole second)",
+            config.spin.as_micros(),
+            MAX_SPIN.as_micros()
+        ));
+    }
+    if config.cleanup_interval.is_zero() {
+        return bad("--cleanup-interval-s must be positive".into());
     }
     if !(1..=4096).contains(&config.queue_capacity) {
         return bad(format!(
@@ -481,14 +524,7 @@ fn dispatch(
                 )
                 .entered();
                 let error = ProtoError::new(ErrorCode::Overloaded, detail);
-                reply_error(
-                    job.request,
-                    &header,
-                    &error,
-                    job.received,
-                    notifier,
-                    shared,
-                );
+                reply_error(job.request, &header, &error, job.received, notifier, shared);
             };
             match queue.push(client, job) {
                 Admission::Queued => {}
@@ -537,19 +573,49 @@ fn worker(
     jobs: &FairQueue<Job>,
     shared: &Shared,
     notifier: &Notifier<Ipc>,
-    pool: Option<&rayon::ThreadPool>,
+    pool: &rayon::ThreadPool,
 ) {
     while let Some(job) = jobs.pop() {
         shared.counters.busy_workers.fetch_add(1, Ordering::Relaxed);
-        serve(job, shared, notifier, pool);
+        // `serve` catches the estimator's panics itself and answers; this is the last line of
+        // defence for the rest of it, so a worker never dies and its counter stays right.
+        let served = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            serve(job, shared, notifier, pool)
+        }));
         shared.counters.busy_workers.fetch_sub(1, Ordering::Relaxed);
+        if served.is_err() {
+            error!("serving a request panicked outside the estimator; the request got no answer");
+        }
     }
 }
 
-/// Runs the estimator on one flow/pose request and sends the answer. With a `pool` the
-/// estimator call runs on it (the worker thread waits), so its rayon work uses that pool's
+/// The message of a caught panic.
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
+    payload
+        .downcast_ref::<&str>()
+        .copied()
+        .or_else(|| payload.downcast_ref::<String>().map(String::as_str))
+        .unwrap_or("no message")
+}
+
+/// The first non-finite value of an estimate, if any: a NaN answer is a failure, not a result.
+fn non_finite_part(task: Task, flow: &[f32], estimate: &Estimate) -> Option<String> {
+    if task == Task::Flow
+        && let Some(i) = flow.iter().position(|v| !v.is_finite())
+    {
+        return Some(format!("flow of source point {} is {}", i / 3, flow[i]));
+    }
+    let t = estimate.transform.as_ref()?;
+    let q = t.quaternion_wxyz();
+    let tr = [t.translation.x, t.translation.y, t.translation.z];
+    (!q.iter().chain(&tr).all(|v| v.is_finite()))
+        .then(|| format!("pose is not finite (quaternion {q:?}, translation {tr:?})"))
+}
+
+/// Runs the estimator on one flow/pose request and sends the answer. The estimator call runs
+/// on the worker's `pool` (the worker thread waits), so its rayon work uses that pool's
 /// threads only.
-fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: Option<&rayon::ThreadPool>) {
+fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: &rayon::ThreadPool) {
     let Job {
         request,
         shape,
@@ -558,6 +624,12 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: Option<&rayo
     let header = *request.user_header();
     let span = info_span!("request", id = header.request_id, task = shape.task.name());
     let _span = span.entered();
+    // A client that timed out and left would never read the answer: do not spend a worker on
+    // it (under overload, clients that retry after a timeout would otherwise be served twice).
+    if !request.is_connected() {
+        debug!("client gone before its request was run; skipped");
+        return;
+    }
     let queue_wait = received.elapsed();
     let mut timings = StageTimings {
         queue_wait_us: micros(queue_wait),
@@ -592,20 +664,32 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: Option<&rayo
     // estimator gets an ordinary `&mut [[f32; 3]]` (a memset, far cheaper than a copy).
     let mut loan = loan.write_from_fn(|_| 0.0f32);
     let estimator = &*shared.estimator;
-    let result = match shape.task {
+    // Inputs were checked, but they live in the client's memory and could change under us:
+    // a panic in the estimator is answered like any failure and the worker serves on.
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match shape.task {
         Task::Flow => {
             let (out, _) = loan.payload_mut().as_chunks_mut::<3>();
-            on_pool(pool, || {
-                estimator.flow(source, target, shape.iterations, out)
-            })
+            pool.install(|| estimator.flow(source, target, shape.iterations, out))
         }
-        _ => on_pool(pool, || estimator.pose(source, target, shape.iterations)),
+        _ => pool.install(|| estimator.pose(source, target, shape.iterations)),
+    }));
+    let failure = match result {
+        Ok(Ok(estimate)) => match non_finite_part(shape.task, loan.payload(), &estimate) {
+            None => Ok(estimate),
+            Some(what) => Err(format!("the estimate is not finite: {what}")),
+        },
+        Ok(Err(e)) => Err(e.0),
+        Err(payload) => {
+            let message = panic_message(payload.as_ref());
+            error!(panic = message, "the estimator panicked");
+            Err(format!("the estimator panicked: {message}"))
+        }
     };
-    let estimate = match result {
+    let estimate = match failure {
         Ok(e) => e,
-        Err(e) => {
+        Err(detail) => {
             drop(loan);
-            let error = ProtoError::new(ErrorCode::EstimatorFailed, e.0);
+            let error = ProtoError::new(ErrorCode::EstimatorFailed, detail);
             reply_error(request, &header, &error, received, notifier, shared);
             return;
         }
@@ -692,14 +776,6 @@ fn send_header_only(
             layout::notify_client(notifier, reply_token);
         }
         Err(e) => warn!(error = %e, "cannot answer request"),
-    }
-}
-
-/// Runs `f` on `pool` when there is one, else on the calling thread.
-fn on_pool<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Send) -> R {
-    match pool {
-        Some(pool) => pool.install(f),
-        None => f(),
     }
 }
 

@@ -31,11 +31,20 @@ pub struct EstimatorError(pub String);
 
 /// A motion estimator shared by all worker threads (hence `Send + Sync`, `&self`).
 ///
-/// Inputs are validated before they get here: both clouds non-empty, finite, within the
-/// daemon's point limit, iterations within `0..=rcp_proto::MAX_ITERATIONS`.
+/// Inputs are validated before they get here: both clouds non-empty, finite, within
+/// `rcp_proto::MAX_ABS_COORDINATE` and the daemon's point limit, iterations within
+/// `0..=rcp_proto::MAX_ITERATIONS`. The points stay in the client's shared memory, though, so a
+/// hostile client can change them afterwards: an estimator must not rely on them for memory
+/// safety. The daemon answers a panic, or a non-finite estimate, with `estimator_failed`.
 pub trait Estimator: Send + Sync {
     /// Short name reported by `rcpctl ping` and in the ready line (`icp`, `rcp`).
     fn name(&self) -> &'static str;
+
+    /// Points per cloud this estimator can take (inclusive), when narrower than what the
+    /// daemon accepts: rcpd refuses to start with a `--max-points` above the upper end.
+    fn point_range(&self) -> Option<(u32, u32)> {
+        None
+    }
 
     /// Scene flow: writes one vector per source point into `out` (`out.len() == source.len()`),
     /// which is the response buffer in shared memory.

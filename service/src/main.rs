@@ -69,14 +69,14 @@ struct Args {
     /// Spinning costs up to this much of one core per request and saves ~40 us per wake-up.
     #[arg(long, default_value_t = 200)]
     spin_us: u64,
-    /// Seconds between reclaiming the shared memory of clients that died.
-    #[arg(long, default_value_t = 1.0)]
+    /// Seconds between reclaiming the shared memory of clients that died (up to a day).
+    #[arg(long, default_value_t = 1.0, value_parser = cleanup_seconds)]
     cleanup_interval_s: f64,
     /// ICP: most alternations per request.
     #[arg(long, default_value_t = IcpSettings::default().max_iterations)]
     icp_max_iterations: usize,
-    /// ICP: ignore pairs farther apart than this (metres); default uses every pair.
-    #[arg(long)]
+    /// ICP: ignore pairs farther apart than this (metres, positive); default uses every pair.
+    #[arg(long, value_parser = positive_metres)]
     icp_max_distance: Option<f32>,
     /// Log format on stderr.
     #[arg(long, value_enum, default_value_t = LogFormat::Pretty)]
@@ -84,6 +84,24 @@ struct Args {
     /// Log filter (tracing EnvFilter syntax); `debug` logs every request with its timings.
     #[arg(long, default_value = "info")]
     log_level: String,
+}
+
+/// `--cleanup-interval-s`: a finite number of seconds in (0, 86400].
+fn cleanup_seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v <= 86_400.0 => Ok(v),
+        Ok(_) => Err(format!("{s} is outside (0, 86400] seconds")),
+        Err(e) => Err(format!("{s} is not a number: {e}")),
+    }
+}
+
+/// `--icp-max-distance`: a finite, positive distance in metres.
+fn positive_metres(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        Ok(_) => Err(format!("{s} is not a positive, finite distance")),
+        Err(e) => Err(format!("{s} is not a number: {e}")),
+    }
 }
 
 fn main() -> ExitCode {
@@ -128,7 +146,7 @@ fn main() -> ExitCode {
         },
         max_points: args.max_points,
         workers: args.workers,
-        worker_threads: Some(usize::from(threads)),
+        worker_threads: usize::from(threads),
         queue_capacity: args.queue,
         max_clients: args.max_clients,
         max_in_flight_per_client: args.max_in_flight,
@@ -136,9 +154,7 @@ fn main() -> ExitCode {
         cleanup_interval: Duration::from_secs_f64(args.cleanup_interval_s.max(0.01)),
     };
     // The wire's ServiceInfo has no field for it, so only the ready line shows it.
-    let worker_threads = config
-        .worker_threads
-        .map_or_else(|| "global-pool".to_string(), |t| t.to_string());
+    let worker_threads = config.worker_threads;
     let result = daemon::run(&config, stop, |info| {
         tracing::info!(
             "ready service={} estimator={} points<={} workers={} worker_threads={} queue={} \

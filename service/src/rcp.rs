@@ -101,6 +101,10 @@ impl Estimator for RcpEstimator {
         "rcp"
     }
 
+    fn point_range(&self) -> Option<(u32, u32)> {
+        Some((rcp_model::MIN_POINTS as u32, rcp_model::MAX_POINTS as u32))
+    }
+
     fn flow(
         &self,
         source: &[[f32; 3]],

@@ -138,6 +138,30 @@ impl<J> FairQueue<J> {
         self.lock().closed = true;
         self.ready.notify_all();
     }
+
+    /// Closes the queue and takes every queued job at once (in serving order), so no worker
+    /// starts one of them: `pop` returns `None` from now on.
+    pub fn close_taking_queued(&self) -> Vec<J> {
+        let mut s = self.lock();
+        s.closed = true;
+        let mut jobs = Vec::with_capacity(s.len);
+        while let Some(client) = s.turn.pop_front() {
+            let queue = s
+                .per_client
+                .get_mut(&client)
+                .expect("turn lists queued clients");
+            jobs.push(queue.pop_front().expect("queued clients have jobs"));
+            if queue.is_empty() {
+                s.per_client.remove(&client);
+            } else {
+                s.turn.push_back(client);
+            }
+        }
+        s.len = 0;
+        drop(s);
+        self.ready.notify_all();
+        jobs
+    }
 }
 
 #[cfg(test)]
@@ -182,6 +206,18 @@ mod tests {
         assert!(matches!(q.push(1, 8), Admission::Refused(8)));
         assert_eq!(q.pop(), Some(7));
         assert_eq!(q.pop(), None);
+    }
+
+    #[test]
+    fn close_taking_queued_leaves_nothing_for_the_workers() {
+        let q = FairQueue::new(5);
+        for (client, job) in [(1, 10), (1, 11), (2, 20)] {
+            assert!(matches!(q.push(client, job), Admission::Queued));
+        }
+        assert_eq!(q.close_taking_queued(), vec![10, 20, 11]);
+        assert_eq!(q.len(), 0);
+        assert_eq!(q.pop(), None);
+        assert!(matches!(q.push(3, 30), Admission::Refused(30)));
     }
 
     #[test]

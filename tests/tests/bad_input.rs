@@ -31,6 +31,8 @@ fn daemon_refuses_each_bad_request_with_its_code_and_keeps_serving() {
     nan[3 * (15 + 3) + 1] = f32::NAN; // target point 3
     let mut inf = payload(20);
     inf[3 * 2] = f32::NEG_INFINITY; // source point 2
+    let mut huge = payload(20);
+    huge[3 * (10 + 7) + 2] = -3.0e38; // target point 7: finite, but squares overflow f32
 
     let cases: Vec<(&str, RequestHeader, Vec<f32>, ErrorCode, &str)> = vec![
         (
@@ -124,6 +126,13 @@ fn daemon_refuses_each_bad_request_with_its_code_and_keeps_serving() {
             inf,
             ErrorCode::NonFiniteCoordinate,
             "source point 2",
+        ),
+        (
+            "huge",
+            flow_header(10, 10),
+            huge,
+            ErrorCode::CoordinateOutOfRange,
+            "target point 7",
         ),
         (
             "too few for ICP",
@@ -225,5 +234,51 @@ fn back_to_back_refusals_never_find_the_borrow_still_held() {
     assert!(
         !log.contains("receive failed"),
         "the receive loop met a held borrow:\n{log}"
+    );
+}
+
+/// rcpd's own flags: a value it cannot honour stops it at start with a message naming the flag
+/// and the limit, instead of a panic or a daemon that refuses every request later.
+#[test]
+fn operator_settings_out_of_range_stop_rcpd_with_their_limit() {
+    let cases: [(&[&str], i32, &[&str]); 5] = [
+        // clap usage errors (status 2)
+        (&["--cleanup-interval-s", "inf"], 2, &["inf", "86400"]),
+        (&["--cleanup-interval-s", "0"], 2, &["(0, 86400]"]),
+        (&["--icp-max-distance", "NaN"], 2, &["positive, finite"]),
+        (&["--icp-max-distance=-1"], 2, &["positive, finite"]),
+        // settings checked against each other (status 1)
+        (
+            &["--max-points", "40000"],
+            1,
+            &["--max-points 40000", "64..=32768"],
+        ),
+    ];
+    for (flags, status, needles) in cases {
+        let out = std::process::Command::new(bin("rcpd"))
+            .args(["--service", &unique_service("flags")])
+            .args(flags)
+            .output()
+            .expect("run rcpd");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(status), "{flags:?}: {stderr}");
+        for needle in needles {
+            assert!(
+                stderr.contains(needle),
+                "{flags:?}: {needle:?} not in {stderr}"
+            );
+        }
+    }
+    // --spin-us beyond a second
+    let out = std::process::Command::new(bin("rcpd"))
+        .args(["--service", &unique_service("spin"), "--estimator", "icp"])
+        .args(["--spin-us", "5000000"])
+        .output()
+        .expect("run rcpd");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("--spin-us 5000000 exceeds 1000000"),
+        "{stderr}"
     );
 }

@@ -61,10 +61,10 @@ fn largest_difference(a: &[[f32; 3]], b: &[[f32; 3]]) -> f32 {
 }
 
 #[test]
-fn two_single_thread_workers_serve_two_clients_like_the_shared_pool_daemon() {
+fn two_single_thread_workers_serve_two_concurrent_clients_like_one_worker_alone() {
     let inputs = Arc::new(inputs());
 
-    // Reference: the same network with the default threads per worker.
+    // Reference: the same network in a daemon with one worker, one request at a time.
     let expected: Vec<Vec<[f32; 3]>> = {
         let service = unique_service("wt-ref");
         let _daemon = Daemon::start(&service, &["--estimator", "rcp", "--workers", "1"]);
@@ -120,7 +120,7 @@ fn two_single_thread_workers_serve_two_clients_like_the_shared_pool_daemon() {
             let diff = largest_difference(vectors, &expected[i]);
             assert!(
                 diff < 1e-4,
-                "client {i} round {round}: flow differs from the shared-pool daemon's by {diff}"
+                "client {i} round {round}: flow differs from the one-worker daemon's by {diff}"
             );
         }
     }

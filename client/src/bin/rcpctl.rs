@@ -23,7 +23,7 @@ struct Args {
     #[arg(long, global = true, default_value = "rcp")]
     service: String,
     /// Longest wait for an answer, milliseconds.
-    #[arg(long, global = true, default_value_t = 5000)]
+    #[arg(long, global = true, default_value_t = 30_000)]
     timeout_ms: u64,
     /// Busy-poll this many microseconds for the answer before blocking.
     #[arg(long, global = true, default_value_t = 200)]

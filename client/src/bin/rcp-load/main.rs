@@ -71,7 +71,7 @@ struct Args {
     #[arg(long, value_enum, default_value_t = TaskArg::Flow)]
     task: TaskArg,
     /// Longest wait for one answer, milliseconds; a request past it counts as a timeout.
-    #[arg(long, default_value_t = 5000)]
+    #[arg(long, default_value_t = 30_000)]
     timeout_ms: u64,
     /// Client busy-polls this long for the answer before blocking on the wake-up event.
     #[arg(long, default_value_t = 200)]
