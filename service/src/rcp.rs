@@ -12,6 +12,11 @@ use rcp_pose::RcpPoseEstimator;
 
 use crate::estimator::{Estimate, Estimator, EstimatorError, timed};
 
+// The wire's limits and the network's are written twice (rcp-model knows nothing of the
+// protocol); these keep them equal.
+const _: () = assert!(rcp_model::MAX_ITERATIONS == rcp_proto::MAX_ITERATIONS as usize);
+const _: () = assert!(rcp_model::MAX_POINTS == rcp_proto::DEFAULT_MAX_POINTS as usize);
+
 /// `weights/rcp-flow.safetensors` as committed when this binary was built.
 pub static SHIPPED_FLOW_WEIGHTS: &[u8] = include_bytes!(concat!(
     env!("CARGO_MANIFEST_DIR"),

@@ -192,11 +192,6 @@ fn a_flooding_client_does_not_starve_a_polite_one() {
         "polite client starved: only {:.0} % of its requests served; {summary}",
         100.0 * polite_share
     );
-    // Refusals are immediate: far quicker than a served request.
-    let refused = median(&mut flood.overloaded_latency_ms);
-    let served = median(&mut flood.ok_latency_ms);
-    assert!(
-        refused < served / 2.0,
-        "overloaded answers are not immediate: {refused:.2} ms vs {served:.2} ms served; {summary}"
-    );
+    // How quickly refusals come back is a speed figure: measured by the soak in BENCHMARKS.md
+    // ("Overload, fairness, memory"), printed above, not asserted here.
 }

@@ -101,3 +101,51 @@ fn rcpd_serves_the_rcp_networks_by_default() {
     assert_eq!(flow.vectors.len(), source.len());
     assert!(finite(&flow.vectors));
 }
+
+/// Mean end-point error of `flow` against the truth.
+fn epe(flow: &[[f32; 3]], truth: &[[f32; 3]]) -> f64 {
+    let sum: f64 = flow
+        .iter()
+        .zip(truth)
+        .map(|(f, t)| {
+            let d = [f[0] - t[0], f[1] - t[1], f[2] - t[2]];
+            f64::from((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt())
+        })
+        .sum();
+    sum / flow.len() as f64
+}
+
+/// The served network is the trained one, not merely a finite one: on simulated LiDAR sweeps
+/// (ego-motion and moving cars) its flow is far closer to the truth than zero flow is.
+#[test]
+fn the_default_daemon_serves_flow_that_beats_zero_flow_on_lidar_sweeps() {
+    let service = unique_service("accuracy");
+    let _daemon = Daemon::start(&service, &["--workers", "1"]);
+    let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
+    let (mut model, mut zero) = (0.0, 0.0);
+    for seed in [11u64, 12] {
+        let s = rcp_sim::generate_flow_sample(rcp_sim::SceneKind::Lidar, seed);
+        let rows = rcp_sim::sample_points(&s.pc1, 4096, seed);
+        let source: Vec<[f32; 3]> = rows.iter().map(|&i| s.pc1[i as usize]).collect();
+        let truth: Vec<[f32; 3]> = rows
+            .iter()
+            .map(|&i| {
+                let (a, b) = (s.pc1[i as usize], s.pc2[i as usize]);
+                [b[0] - a[0], b[1] - a[1], b[2] - a[2]]
+            })
+            .collect();
+        // the target drawn independently, as the paper does
+        let target: Vec<[f32; 3]> = rcp_sim::sample_points(&s.pc2, 4096, seed + 100)
+            .iter()
+            .map(|&i| s.pc2[i as usize])
+            .collect();
+        let flow = client.flow(&source, &target, 7).unwrap();
+        model += epe(&flow.vectors, &truth);
+        zero += epe(&vec![[0.0; 3]; truth.len()], &truth);
+    }
+    eprintln!("EPE3D sums over 2 sweeps: network {model:.3} m, zero flow {zero:.3} m");
+    assert!(
+        model < 0.4 * zero,
+        "EPE3D of the served network {model:.3} m against zero flow's {zero:.3} m (sums of 2)"
+    );
+}
