@@ -7,6 +7,8 @@
 //! (half of it); k = 32, 16, 4, 3. Run on one thread to compare the indexes, not the scheduler:
 //!
 //! `RAYON_NUM_THREADS=1 cargo bench -p rcp-benches --bench neighbours`
+//!
+//! Also farthest-point sampling at the network's two largest levels (`sampling/fps`).
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use rcp_geom::{GridIndex, KnnIndex, canonical_start, farthest_point_sampling, gather_points};
@@ -74,5 +76,25 @@ fn knn(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, knn);
+/// Farthest-point sampling at the network's levels: 8192 -> 4096 and 4096 -> 2048 (the two
+/// largest of each cloud's pyramid, computed once per request per cloud).
+fn fps(c: &mut Criterion) {
+    let sweep = generate_flow_sample(SceneKind::Lidar, 3).pc1;
+    let p8192 = gather_points(&sweep, &sample_points(&sweep, 8192, 3));
+    let p4096 = fps_level(&p8192, 4096);
+    let mut g = c.benchmark_group("sampling/fps");
+    g.sample_size(20);
+    for (known, m) in [(&p8192, 4096usize), (&p4096, 2048)] {
+        // work = distance updates
+        g.throughput(Throughput::Elements((known.len() * m) as u64));
+        g.bench_with_input(
+            BenchmarkId::from_parameter(format!("{}to{m}", known.len())),
+            known,
+            |b, k| b.iter(|| black_box(farthest_point_sampling(k, m, canonical_start(k)))),
+        );
+    }
+    g.finish();
+}
+
+criterion_group!(benches, knn, fps);
 criterion_main!(benches);

@@ -18,34 +18,63 @@ pub fn canonical_start(points: &[[f32; 3]]) -> usize {
 /// Farthest-point sampling: `m` indices into `points`, the first being `start`, each next one the
 /// point farthest from all chosen so far (ties go to the lowest index, so the order is
 /// deterministic). Returns all indices in FPS order when `m >= points.len()`.
+///
+/// The points are laid out as three coordinate arrays and the distances updated in lanes of
+/// [`LANES`], so the O(n m) inner loop vectorises; the arithmetic per point is that of
+/// [`squared_distance`], so the result is the same as the plain loop's, bit for bit.
 pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize, start: usize) -> Vec<u32> {
     let n = points.len();
     let m = m.min(n);
     if m == 0 {
         return Vec::new();
     }
+    // Padded to whole lanes with copies of point 0: a copy's distance never exceeds point 0's
+    // own, and the search below takes the lowest index, so padding is never chosen.
+    let padded = n.div_ceil(LANES) * LANES;
+    let coord = |a: usize| -> Vec<f32> {
+        (0..padded)
+            .map(|i| points[if i < n { i } else { 0 }][a])
+            .collect()
+    };
+    let (xs, ys, zs) = (coord(0), coord(1), coord(2));
     let mut chosen = Vec::with_capacity(m);
     // squared distance of every point to the nearest chosen one
-    let mut nearest = vec![f32::INFINITY; n];
+    let mut nearest = vec![f32::INFINITY; padded];
     let mut last = start.min(n - 1);
     chosen.push(last as u32);
     for _ in 1..m {
         let c = points[last];
-        let mut best = -1.0f32;
-        let mut best_i = 0usize;
-        for (i, (p, d)) in points.iter().zip(nearest.iter_mut()).enumerate() {
-            let nd = squared_distance(*p, c).min(*d);
-            *d = nd;
-            if nd > best {
-                best = nd;
-                best_i = i;
+        let mut lane_max = [f32::NEG_INFINITY; LANES];
+        for (((d, x), y), z) in nearest
+            .chunks_exact_mut(LANES)
+            .zip(xs.chunks_exact(LANES))
+            .zip(ys.chunks_exact(LANES))
+            .zip(zs.chunks_exact(LANES))
+        {
+            for j in 0..LANES {
+                let (dx, dy, dz) = (x[j] - c[0], y[j] - c[1], z[j] - c[2]);
+                let nd = (dx * dx + dy * dy + dz * dz).min(d[j]);
+                d[j] = nd;
+                lane_max[j] = lane_max[j].max(nd);
             }
         }
-        last = best_i;
+        let best = lane_max.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        // the first point at the largest distance (the plain loop's strict `>` picks it too)
+        last = nearest
+            .chunks_exact(LANES)
+            .position(|d| d.contains(&best))
+            .map(|chunk| {
+                let d = &nearest[chunk * LANES..(chunk + 1) * LANES];
+                chunk * LANES + d.iter().position(|&v| v == best).expect("in this chunk")
+            })
+            .expect("the largest distance is in some chunk");
         chosen.push(last as u32);
     }
     chosen
 }
+
+/// Width of the distance updates in [`farthest_point_sampling`] (one AVX-512 register).
+const LANES: usize = 16;
 
 /// Gathers `points[idx]`.
 pub fn gather_points(points: &[[f32; 3]], idx: &[u32]) -> Vec<[f32; 3]> {
@@ -115,6 +144,32 @@ mod tests {
             assert_eq!(
                 farthest_point_sampling(&pts, m, start),
                 fps_by_definition(&pts, m, start)
+            );
+        }
+    }
+
+    #[test]
+    fn matches_the_definition_off_the_lane_width() {
+        let mut r = ChaCha8Rng::seed_from_u64(8);
+        // 1001 points: the last lane is padded; point 0 is an extreme, so the padding copies of
+        // it are as far as it is and must never be picked instead
+        let mut pts: Vec<[f32; 3]> = (0..1001)
+            .map(|_| {
+                [
+                    r.random_range(-5.0..5.0),
+                    r.random_range(-1.0..1.0),
+                    r.random_range(0.0..20.0),
+                ]
+            })
+            .collect();
+        pts[0] = [-9.0, -3.0, -4.0];
+        for (m, start) in [(120, 500), (60, 1000), (30, canonical_start(&pts))] {
+            let got = farthest_point_sampling(&pts, m, start);
+            assert!(got.iter().all(|&i| (i as usize) < pts.len()));
+            assert_eq!(
+                got,
+                fps_by_definition(&pts, m, start),
+                "m={m} start={start}"
             );
         }
     }
