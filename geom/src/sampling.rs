@@ -1,5 +1,3 @@
-use crate::squared_distance;
-
 /// Index of the lexicographically smallest point (x, then y, then z; ties: lowest index).
 ///
 /// Farthest-point sampling starts here rather than at index 0 so that the sampled subset does not
@@ -21,7 +19,7 @@ pub fn canonical_start(points: &[[f32; 3]]) -> usize {
 ///
 /// The points are laid out as three coordinate arrays and the distances updated in lanes of
 /// [`LANES`], so the O(n m) inner loop vectorises; the arithmetic per point is that of
-/// [`squared_distance`], so the result is the same as the plain loop's, bit for bit.
+/// [`crate::squared_distance`], so the result is the same as the plain loop's, bit for bit.
 pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize, start: usize) -> Vec<u32> {
     let n = points.len();
     let m = m.min(n);
@@ -84,6 +82,7 @@ pub fn gather_points(points: &[[f32; 3]], idx: &[u32]) -> Vec<[f32; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::squared_distance;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
