@@ -148,6 +148,8 @@ impl NearestNeighbours for KnnIndex {
 /// Cells are sized for about 2 points each; a query scans rings of cells outwards until the k-th
 /// distance found is certainly smaller than anything in the next ring.
 pub struct GridIndex {
+    /// The indexed points in cell order (`points[j]` is input point `order[j]`), so a cell's
+    /// points are read contiguously.
     points: Vec<[f32; 3]>,
     origin: [f32; 3],
     cell: f32,
@@ -230,7 +232,7 @@ impl GridIndex {
             fill[c as usize] += 1;
         }
         GridIndex {
-            points: points.to_vec(),
+            points: order.iter().map(|&i| points[i as usize]).collect(),
             origin: lo,
             cell,
             dims,
@@ -276,25 +278,23 @@ impl GridIndex {
             for z in lo[2].max(0)..=hi[2].min(self.dims[2] as isize - 1) {
                 for y in lo[1].max(0)..=hi[1].min(self.dims[1] as isize - 1) {
                     let on_shell_zy = z == lo[2] || z == hi[2] || y == lo[1] || y == hi[1];
-                    let xs: Box<dyn Iterator<Item = isize>> = if on_shell_zy {
-                        Box::new(lo[0].max(0)..=hi[0].min(self.dims[0] as isize - 1))
+                    let (x_lo, x_hi) = (lo[0].max(0), hi[0].min(self.dims[0] as isize - 1));
+                    // Inside the shell's z/y extent only the two x ends of the row are new.
+                    let step = if on_shell_zy {
+                        1
                     } else {
-                        let mut v = Vec::with_capacity(2);
-                        if lo[0] >= 0 {
-                            v.push(lo[0]);
-                        }
-                        if hi[0] < self.dims[0] as isize && hi[0] != lo[0] {
-                            v.push(hi[0]);
-                        }
-                        Box::new(v.into_iter())
+                        (hi[0] - lo[0]).max(1) as usize
                     };
-                    for x in xs {
+                    for x in (lo[0]..=hi[0])
+                        .step_by(step)
+                        .filter(|x| (x_lo..=x_hi).contains(x))
+                    {
                         let cell =
                             x as usize + self.dims[0] * (y as usize + self.dims[1] * z as usize);
                         let s = self.starts[cell] as usize;
                         let e = self.starts[cell + 1] as usize;
-                        for &pi in &self.order[s..e] {
-                            let d = squared_distance(self.points[pi as usize], q);
+                        for (p, &pi) in self.points[s..e].iter().zip(&self.order[s..e]) {
+                            let d = squared_distance(*p, q);
                             insert_sorted(idx, d2, &mut count, k, pi, d);
                         }
                     }
