@@ -279,6 +279,10 @@ pub struct EvalPoseArgs {
     /// whose metadata says `inference_input_stats = true` do so without this flag)
     #[arg(long)]
     pub bn_batch_stats: bool,
+    /// Batch norms use the running estimates even where the weights' metadata asks for each
+    /// cloud's own statistics
+    #[arg(long, conflicts_with = "bn_batch_stats")]
+    pub bn_running_stats: bool,
 }
 
 /// Runs a whole evaluation from the command line: loads the weights and the pairs, prints the
@@ -306,8 +310,8 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     let mut est = RcpPoseEstimator::from_safetensors(&args.weights)
         .with_context(|| format!("loading {}", args.weights.display()))?;
-    if args.bn_batch_stats {
-        est.set_norm_from_input(true);
+    if args.bn_batch_stats || args.bn_running_stats {
+        est.set_norm_from_input(args.bn_batch_stats);
     }
     eprintln!(
         "batch norms: {}",
