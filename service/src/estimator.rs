@@ -108,6 +108,15 @@ pub enum EstimatorKind {
     Icp,
 }
 
+/// `--pose-refine` choices: what the rcp estimator does after the registration network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PoseRefine {
+    /// The network's pose as it is.
+    None,
+    /// Point-to-point ICP started from the network's pose.
+    Icp,
+}
+
 /// Everything an estimator may need from the command line.
 #[derive(Debug, Clone)]
 pub struct EstimatorOptions {
@@ -115,6 +124,8 @@ pub struct EstimatorOptions {
     pub weights: Option<PathBuf>,
     /// Registration weights for `rcp` pose requests (default: the shipped ones).
     pub pose_weights: Option<PathBuf>,
+    /// What follows the registration network for `rcp` pose requests.
+    pub pose_refine: PoseRefine,
     pub icp: crate::icp::IcpSettings,
 }
 
@@ -137,6 +148,7 @@ pub fn build(
         EstimatorKind::Rcp => Ok(Arc::new(crate::rcp::RcpEstimator::load(
             options.weights.as_ref(),
             options.pose_weights.as_ref(),
+            options.pose_refine,
         )?)),
     }
 }

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use rcp_service::daemon::{self, DaemonConfig};
-use rcp_service::estimator::{EstimatorKind, EstimatorOptions};
+use rcp_service::estimator::{EstimatorKind, EstimatorOptions, PoseRefine};
 use rcp_service::icp::IcpSettings;
 
 #[global_allocator]
@@ -39,6 +39,10 @@ struct Args {
     /// default: the shipped `weights/rcp-pose.safetensors`.
     #[arg(long)]
     pose_weights: Option<PathBuf>,
+    /// What follows the registration network for `pose` requests with `--estimator rcp`:
+    /// `icp` refines its pose with point-to-point ICP started there, `none` returns it as is.
+    #[arg(long, value_enum, default_value_t = PoseRefine::None)]
+    pose_refine: PoseRefine,
     /// Largest cloud (points, each of source and target) a request may carry. Sets the size of
     /// the preallocated reply memory: max_clients * 2 * max_in_flight * 3 * N * 12 bytes.
     #[arg(long, default_value_t = rcp_proto::DEFAULT_MAX_POINTS)]
@@ -136,6 +140,7 @@ fn main() -> ExitCode {
         estimator_options: EstimatorOptions {
             weights: args.weights.clone(),
             pose_weights: args.pose_weights.clone(),
+            pose_refine: args.pose_refine,
             icp: IcpSettings {
                 max_iterations: args.icp_max_iterations,
                 max_correspondence_distance: args

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use rcp_model::RcpFlowEstimator;
 use rcp_pose::RcpPoseEstimator;
 
-use crate::estimator::{Estimate, Estimator, EstimatorError, timed};
+use crate::estimator::{Estimate, Estimator, EstimatorError, PoseRefine, timed};
 
 // The wire's limits and the network's are written twice (rcp-model knows nothing of the
 // protocol); these keep them equal.
@@ -47,6 +47,7 @@ pub enum RcpLoadError {
 pub struct RcpEstimator {
     flow: RcpFlowEstimator,
     pose: RcpPoseEstimator,
+    pose_refine: PoseRefine,
 }
 
 fn origin(path: Option<&Path>) -> String {
@@ -58,6 +59,7 @@ impl RcpEstimator {
     pub fn load(
         flow_weights: Option<&PathBuf>,
         pose_weights: Option<&PathBuf>,
+        pose_refine: PoseRefine,
     ) -> Result<Self, RcpLoadError> {
         let flow = match flow_weights {
             Some(p) => RcpFlowEstimator::from_safetensors(p),
@@ -75,7 +77,11 @@ impl RcpEstimator {
             origin: origin(pose_weights.map(PathBuf::as_path)),
             source,
         })?;
-        Ok(Self { flow, pose })
+        Ok(Self {
+            flow,
+            pose,
+            pose_refine,
+        })
     }
 }
 
@@ -139,7 +145,13 @@ impl Estimator for RcpEstimator {
         iterations: u16,
     ) -> Result<Estimate, EstimatorError> {
         check_sizes(source, target)?;
-        let (pose, model) = timed(|| self.pose.pose(source, target, iterations as usize));
+        let iterations_net = iterations as usize;
+        let (pose, model) = timed(|| match self.pose_refine {
+            PoseRefine::None => self.pose.pose(source, target, iterations_net),
+            PoseRefine::Icp => self
+                .pose
+                .pose_refined_by_icp(source, target, iterations_net),
+        });
         let pose = pose.map_err(|e| EstimatorError(e.to_string()))?;
         Ok(Estimate {
             transform: Some(pose),

@@ -149,3 +149,20 @@ fn the_default_daemon_serves_flow_that_beats_zero_flow_on_lidar_sweeps() {
         "EPE3D of the served network {model:.3} m against zero flow's {zero:.3} m (sums of 2)"
     );
 }
+
+/// `--pose-refine icp` runs ICP from the network's pose: on an exact rigid copy the answer is
+/// the true motion, which the network alone does not reach.
+#[test]
+fn pose_refine_icp_lands_on_the_true_motion_of_an_exact_copy() {
+    let service = unique_service("refine");
+    let _daemon = Daemon::start(&service, &["--workers", "1", "--pose-refine", "icp"]);
+    let mut client = Client::connect(&service, Duration::from_secs(60)).unwrap();
+    let source = blob(2048, 5);
+    let truth = motion(2);
+    let pose = client.pose(&source, &moved(&source, &truth), 7).unwrap();
+    let (rot, trans) = pose_error(&pose.transform, &truth);
+    assert!(
+        rot < 0.05 && trans < 1e-3,
+        "refined pose off by {rot} deg, {trans} m"
+    );
+}
