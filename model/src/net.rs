@@ -451,6 +451,8 @@ impl PointWiseOptimLayer {
     }
 
     /// Returns (auxiliary flow at the 1/4 level = flow + step * soft closest-point offset, cost).
+    /// Differentiable (candle ops) whatever the mode; [`Self::forward_with_mode`] takes a fused
+    /// path at inference.
     pub fn forward(
         &self,
         warped: &Levels,
@@ -458,6 +460,21 @@ impl PointWiseOptimLayer {
         tgt: &Levels,
         ctx: &TargetContext,
         flow_lr: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        self.forward_with_mode(warped, f_warped, tgt, ctx, flow_lr, Mode::Train)
+    }
+
+    /// [`Self::forward`]; outside `Mode::Train` (f32) the attention, the cost and the offset
+    /// run as one fused pass per point ([`attention_offset_inference`]) instead of a dozen
+    /// candle ops over `[n, k, C]` temporaries, several of them broadcasts.
+    pub fn forward_with_mode(
+        &self,
+        warped: &Levels,
+        f_warped: &Tensor,
+        tgt: &Levels,
+        ctx: &TargetContext,
+        flow_lr: &Tensor,
+        mode: Mode,
     ) -> Result<(Tensor, Tensor)> {
         let n = warped.p4.len();
         let k = self.k.min(tgt.p4.len());
@@ -474,20 +491,24 @@ impl PointWiseOptimLayer {
 
         let g1 = self.query_key(f_warped, &warped.t4)?;
         let c = g1.dim(1)?;
-        let g2 = ctx.g2.index_select(&idx_t, 0)?.reshape((n, k, c))?;
-        let (score, cost) = Self::attention(&g1, &g2)?;
+        let (cost, offset) = if mode != Mode::Train && dt == DType::F32 {
+            attention_offset_inference(&g1, &ctx.g2, &idx_t, k, &mask, &tgt.p4, &warped.p4)?
+        } else {
+            let g2 = ctx.g2.index_select(&idx_t, 0)?.reshape((n, k, c))?;
+            let (score, cost) = Self::attention(&g1, &g2)?;
+            let q = tgt.t4.index_select(&idx_t, 0)?.reshape((n, k, 3))?;
+            let w = score.mean(2)?.broadcast_mul(&mask)?; // [n, k]
+            let offset = q
+                .broadcast_sub(&warped.t4.unsqueeze(1)?)?
+                .broadcast_mul(&w.unsqueeze(2)?)?
+                .sum(1)?;
+            (cost, offset)
+        };
         let curv = points_tensor(&neighbors::curvature(&warped.p4), dt)?;
         let curv_cost = (&ctx.curvature_raw - self.curvate_net.forward(&curv)?)?.sqr()?;
         let cost = self
             .mlp_conv
             .forward(&Tensor::cat(&[&cost, &curv_cost], 1)?)?;
-
-        let q = tgt.t4.index_select(&idx_t, 0)?.reshape((n, k, 3))?;
-        let w = score.mean(2)?.broadcast_mul(&mask)?; // [n, k]
-        let offset = q
-            .broadcast_sub(&warped.t4.unsqueeze(1)?)?
-            .broadcast_mul(&w.unsqueeze(2)?)?
-            .sum(1)?;
         Ok(((flow_lr + (offset * self.step)?)?, cost))
     }
 
@@ -502,6 +523,98 @@ impl PointWiseOptimLayer {
             + self.mlp_conv.flops(n)
             + 6 * n as u64 * k * c
     }
+}
+
+/// Inference form of [`PointWiseOptimLayer::attention`] followed by the soft closest-point
+/// offset, one point at a time (its `k x C` scores stay in cache): for query `i` with keys
+/// `g2[idx[i, j]]`, score = softmax over j of `g1[i] * key / sqrt(C)` per channel, cost =
+/// sum over j of score * (g1[i] - key)^2, and offset = sum over j of the channel mean of
+/// score, times mask[i], times (target[idx[i, j]] - warped[i]). The same operations in the same
+/// order as the candle path, so the two agree to rounding. Returns (cost `[n, C]`, offset
+/// `[n, 3]`).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_offset_inference(
+    g1: &Tensor,
+    g2_all: &Tensor,
+    idx: &Tensor,
+    k: usize,
+    mask: &Tensor,
+    target: &[[f32; 3]],
+    warped: &[[f32; 3]],
+) -> Result<(Tensor, Tensor)> {
+    use rayon::prelude::*;
+    let (n, c) = g1.dims2()?;
+    let idx = idx.to_vec1::<u32>()?;
+    let mask = mask.flatten_all()?.to_vec1::<f32>()?;
+    if idx.len() != n * k || mask.len() != n || warped.len() != n || k == 0 {
+        bail!("attention_offset_inference: inconsistent shapes");
+    }
+    let inv_sqrt_c = (1.0 / (c as f64).sqrt()) as f32;
+    let mut cost = vec![0f32; n * c];
+    let mut offset = vec![[0f32; 3]; n];
+    crate::fused::with_data::<f32, Result<()>>(g1, |q_all| {
+        crate::fused::with_data::<f32, Result<()>>(g2_all, |keys_all| {
+            cost.par_chunks_mut(c)
+                .zip(offset.par_iter_mut())
+                .enumerate()
+                .for_each_init(
+                    || vec![0f32; k * c],
+                    |score, (i, (cost_i, off_i))| {
+                        let q = &q_all[i * c..(i + 1) * c];
+                        let ids = &idx[i * k..(i + 1) * k];
+                        let key = |j: usize| {
+                            let r = ids[j] as usize;
+                            &keys_all[r * c..(r + 1) * c]
+                        };
+                        // softmax over the neighbours, per channel
+                        let mut max = vec![f32::NEG_INFINITY; c];
+                        for j in 0..k {
+                            let (kj, sj) = (key(j), &mut score[j * c..(j + 1) * c]);
+                            for ch in 0..c {
+                                sj[ch] = q[ch] * kj[ch] * inv_sqrt_c;
+                                max[ch] = max[ch].max(sj[ch]);
+                            }
+                        }
+                        let mut den = vec![0f32; c];
+                        for j in 0..k {
+                            let sj = &mut score[j * c..(j + 1) * c];
+                            for ch in 0..c {
+                                sj[ch] = (sj[ch] - max[ch]).exp();
+                                den[ch] += sj[ch];
+                            }
+                        }
+                        cost_i.fill(0.0);
+                        let mut w = [0f32; 3];
+                        for j in 0..k {
+                            let (kj, sj) = (key(j), &mut score[j * c..(j + 1) * c]);
+                            let mut sum = 0f32;
+                            for ch in 0..c {
+                                sj[ch] /= den[ch];
+                                let d = q[ch] - kj[ch];
+                                cost_i[ch] += sj[ch] * (d * d);
+                                sum += sj[ch];
+                            }
+                            let wj = sum / c as f32 * mask[i];
+                            let t = target[ids[j] as usize];
+                            for a in 0..3 {
+                                w[a] += (t[a] - warped[i][a]) * wj;
+                            }
+                        }
+                        *off_i = w;
+                    },
+                );
+            Ok(())
+        })?
+    })??;
+    let dev = Device::Cpu;
+    Ok((
+        Tensor::from_vec(cost, (n, c), &dev)?,
+        Tensor::from_vec(
+            offset.into_iter().flatten().collect::<Vec<f32>>(),
+            (n, 3),
+            &dev,
+        )?,
+    ))
 }
 
 /// Recurrent regularisation: a GRU (hidden 128) whose gates are set_convs (k 4, one linear
@@ -739,9 +852,14 @@ impl SceneFlowNet {
             ..wl
         };
         let f_w = self.feature_extraction.forward(&wl, mode)?;
-        let (aux_flow, cost) =
-            self.pointwise_optim_layer
-                .forward(&wl, &f_w, &s.tgt.levels, &st.ctx, &flow_lr)?;
+        let (aux_flow, cost) = self.pointwise_optim_layer.forward_with_mode(
+            &wl,
+            &f_w,
+            &s.tgt.levels,
+            &st.ctx,
+            &flow_lr,
+            mode,
+        )?;
         st.hidden = self
             .gru
             .forward(&st.hidden, &l.t4, &f_w, &cost, &aux_flow, &s.sx, mode)?;

@@ -102,6 +102,51 @@ fn attention_weights_sum_to_one_per_channel() -> Result<()> {
 }
 
 #[test]
+fn fused_attention_and_offset_match_the_candle_ops() -> Result<()> {
+    let dev = Device::Cpu;
+    let mut r = ChaCha8Rng::seed_from_u64(5);
+    let (n, nt, k, c) = (50usize, 40usize, 6usize, 16usize);
+    let mut rand_t = |len: usize, shape: (usize, usize)| {
+        Tensor::from_vec(
+            (0..len)
+                .map(|_| r.random_range(-2f32..2.0))
+                .collect::<Vec<_>>(),
+            shape,
+            &dev,
+        )
+    };
+    let g1 = rand_t(n * c, (n, c))?;
+    let g2_all = rand_t(nt * c, (nt, c))?;
+    let target = scene(nt, 6);
+    let warped = scene(n, 7);
+    let idx: Vec<u32> = (0..n * k).map(|i| ((i * 7 + i / k) % nt) as u32).collect();
+    let idx_t = Tensor::from_vec(idx, n * k, &dev)?;
+    let mask_v: Vec<f32> = (0..n).map(|i| if i % 9 == 4 { 0.0 } else { 1.0 }).collect();
+    let mask = Tensor::from_vec(mask_v, (n, 1), &dev)?;
+
+    let (cost, offset) =
+        crate::net::attention_offset_inference(&g1, &g2_all, &idx_t, k, &mask, &target, &warped)?;
+    // the differentiable path of PointWiseOptimLayer::forward_with_mode
+    let g2 = g2_all.index_select(&idx_t, 0)?.reshape((n, k, c))?;
+    let (score, want_cost) = PointWiseOptimLayer::attention(&g1, &g2)?;
+    let q = points_tensor(&target, DType::F32)?
+        .index_select(&idx_t, 0)?
+        .reshape((n, k, 3))?;
+    let w = score.mean(2)?.broadcast_mul(&mask)?;
+    let want_offset = q
+        .broadcast_sub(&points_tensor(&warped, DType::F32)?.unsqueeze(1)?)?
+        .broadcast_mul(&w.unsqueeze(2)?)?
+        .sum(1)?;
+    assert!(max_abs_diff(&cost, &want_cost) < 1e-5, "cost");
+    assert!(max_abs_diff(&offset, &want_offset) < 1e-5, "offset");
+    // a masked point has no offset
+    let off = offset.to_vec2::<f32>()?;
+    assert_eq!(off[4], [0.0; 3]);
+    assert!(off[3].iter().any(|v| *v != 0.0));
+    Ok(())
+}
+
+#[test]
 fn sinkhorn_marginals() -> Result<()> {
     let dev = Device::Cpu;
     let mut r = ChaCha8Rng::seed_from_u64(4);
