@@ -558,8 +558,9 @@ pub fn attention_offset_inference(
                 .zip(offset.par_iter_mut())
                 .enumerate()
                 .for_each_init(
-                    || vec![0f32; k * c],
-                    |score, (i, (cost_i, off_i))| {
+                    // per-thread scratch: scores [k, C], channel maxima and softmax sums [C]
+                    || (vec![0f32; k * c], vec![0f32; c], vec![0f32; c]),
+                    |(score, max, den), (i, (cost_i, off_i))| {
                         let q = &q_all[i * c..(i + 1) * c];
                         let ids = &idx[i * k..(i + 1) * k];
                         let key = |j: usize| {
@@ -567,7 +568,7 @@ pub fn attention_offset_inference(
                             &keys_all[r * c..(r + 1) * c]
                         };
                         // softmax over the neighbours, per channel
-                        let mut max = vec![f32::NEG_INFINITY; c];
+                        max.fill(f32::NEG_INFINITY);
                         for j in 0..k {
                             let (kj, sj) = (key(j), &mut score[j * c..(j + 1) * c]);
                             for ch in 0..c {
@@ -575,7 +576,7 @@ pub fn attention_offset_inference(
                                 max[ch] = max[ch].max(sj[ch]);
                             }
                         }
-                        let mut den = vec![0f32; c];
+                        den.fill(0.0);
                         for j in 0..k {
                             let sj = &mut score[j * c..(j + 1) * c];
                             for ch in 0..c {

@@ -122,19 +122,7 @@ impl TrainProtocol {
 
     /// From checkpoint metadata; keys that are absent keep the full protocol's value.
     pub fn from_metadata(md: &HashMap<String, String>) -> Result<Self, PoseError> {
-        fn get<T: std::str::FromStr>(
-            md: &HashMap<String, String>,
-            key: &str,
-            default: T,
-        ) -> Result<T, PoseError> {
-            match md.get(key) {
-                None => Ok(default),
-                Some(v) => v.parse().map_err(|_| PoseError::Metadata {
-                    key: key.into(),
-                    problem: format!("cannot parse `{v}`"),
-                }),
-            }
-        }
+        use crate::weights::parse as get;
         let d = Self::default();
         let p = Self {
             max_angle_deg: get(md, PROTOCOL_KEYS[0], d.max_angle_deg)?,

@@ -68,7 +68,8 @@ fn config_metadata(cfg: &PoseConfig) -> Vec<(String, String)> {
     ]
 }
 
-fn parse<T: std::str::FromStr>(
+/// A metadata value parsed as `T`; an absent key gives `default`.
+pub(crate) fn parse<T: std::str::FromStr>(
     md: &HashMap<String, String>,
     key: &str,
     default: T,
