@@ -71,6 +71,16 @@ pub struct SimConfig {
     pub library: Option<Arc<MeshLibrary>>,
 }
 
+impl SimConfig {
+    /// Flow scenes of both kinds with their motions `factor` times as large (see
+    /// `ThingsConfig::with_motion_scale`, `LidarConfig::with_motion_scale`); pose pairs unchanged.
+    pub fn with_motion_scale(mut self, factor: f32) -> Self {
+        self.things = self.things.with_motion_scale(factor);
+        self.lidar = self.lidar.with_motion_scale(factor);
+        self
+    }
+}
+
 /// Meshes loaded from a directory, each normalised to the unit sphere.
 #[derive(Debug, Clone, Default)]
 pub struct MeshLibrary {

@@ -24,6 +24,8 @@ pub struct LidarConfig {
     pub sensor_height: (f32, f32),
     pub ego_forward: (f32, f32),
     pub ego_max_yaw_deg: f32,
+    /// Range of a moving car's travel between the sweeps (metres).
+    pub car_step: (f32, f32),
     pub moving_cars: (usize, usize),
     pub pedestrians: (usize, usize),
     pub range_noise: f32,
@@ -41,6 +43,7 @@ impl Default for LidarConfig {
             sensor_height: (1.68, 1.78),
             ego_forward: (0.5, 1.5),
             ego_max_yaw_deg: 1.5,
+            car_step: (0.2, 1.6),
             moving_cars: (1, 5),
             pedestrians: (0, 4),
             range_noise: 0.01,
@@ -50,6 +53,15 @@ impl Default for LidarConfig {
 }
 
 impl LidarConfig {
+    /// The same streets with the ego-motion and the cars' travel `factor` times as large
+    /// (pedestrians keep their pace).
+    pub fn with_motion_scale(mut self, factor: f32) -> Self {
+        self.ego_forward = (self.ego_forward.0 * factor, self.ego_forward.1 * factor);
+        self.ego_max_yaw_deg *= factor;
+        self.car_step = (self.car_step.0 * factor, self.car_step.1 * factor);
+        self
+    }
+
     /// Beam directions and a pinhole proxy with pixels one azimuth step wide that reaches
     /// `VISIBILITY_MARGIN_DEG` beyond the beams, so points that drift sideways between sweeps are
     /// still checked for occlusion rather than dropped as out of view.
@@ -346,7 +358,7 @@ pub fn generate(rng: &mut impl Rng, cfg: &LidarConfig) -> FlowDetail {
         };
         let heading =
             if oncoming { std::f32::consts::PI } else { 0.0 } + rng.random_range(-0.04..0.04);
-        let step = rng.random_range(0.2..1.6f32);
+        let step = rng.random_range(cfg.car_step.0..cfg.car_step.1);
         let turn = rng.random_range(-0.015..0.015f32);
         let pose1 = at(x, ground_y, z, heading);
         let forward = pose1.rotation * Vector3::z();

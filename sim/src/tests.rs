@@ -428,3 +428,38 @@ fn no_degenerate_scenes_over_many_seeds() {
         assert!(n > 3_000, "things seed {seed}: {n} points");
     }
 }
+
+fn mean_flow(s: &FlowSample) -> f64 {
+    let total: f64 = s
+        .pc1
+        .iter()
+        .zip(&s.pc2)
+        .map(|(a, b)| dist([a[0].into(), a[1].into(), a[2].into()], *b))
+        .sum();
+    total / s.pc1.len() as f64
+}
+
+#[test]
+fn motion_scale_one_is_the_default_and_two_moves_more() {
+    let doubled = SimConfig::default().with_motion_scale(2.0);
+    let same = SimConfig::default().with_motion_scale(1.0);
+    for kind in [SceneKind::Things, SceneKind::Lidar] {
+        let (mut base, mut hard) = (0.0, 0.0);
+        for seed in 0..4 {
+            let d = generate_flow_sample(kind, seed);
+            assert_eq!(
+                d,
+                generate_flow_detail(kind, seed, &same).sample,
+                "{kind:?}"
+            );
+            let h = generate_flow_detail(kind, seed, &doubled);
+            check_common_conventions(&h);
+            base += mean_flow(&d);
+            hard += mean_flow(&h.sample);
+        }
+        assert!(
+            hard > 1.5 * base,
+            "{kind:?}: mean flow {hard} at scale 2 against {base} at scale 1"
+        );
+    }
+}

@@ -31,6 +31,20 @@ pub struct ThingsConfig {
     pub library_share: f64,
 }
 
+impl ThingsConfig {
+    /// The same scenes with every motion (objects' translations and rotations, the camera's)
+    /// `factor` times as large: harder splits, and training on a range of difficulties.
+    pub fn with_motion_scale(mut self, factor: f32) -> Self {
+        self.object_translation_sigma *= factor;
+        self.object_max_rotation_deg *= factor;
+        for t in &mut self.camera_max_translation {
+            *t *= factor;
+        }
+        self.camera_max_rotation_deg *= factor;
+        self
+    }
+}
+
 impl Default for ThingsConfig {
     fn default() -> Self {
         ThingsConfig {

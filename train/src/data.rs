@@ -73,9 +73,17 @@ pub enum DataConfig {
         /// Absent in checkpoints written before the option existed: procedural shapes only.
         #[serde(default)]
         meshes: Option<PathBuf>,
+        /// Each scene's motions are scaled by a factor drawn uniformly from this range
+        /// (`rcp_sim::SimConfig::with_motion_scale`); absent in older checkpoints: (1, 1).
+        #[serde(default = "unit_motion_scale")]
+        motion_scale: (f32, f32),
     },
     /// HPLFlowNet sample folders below `root`, drawn uniformly.
     Folder { root: PathBuf },
+}
+
+fn unit_motion_scale() -> (f32, f32) {
+    (1.0, 1.0)
 }
 
 /// A source of labelled pairs, addressed by seed.
@@ -84,6 +92,7 @@ pub enum DataSource {
         lidar_fraction: f64,
         /// The generators' settings; `library` holds the meshes, if any.
         sim: Box<SimConfig>,
+        motion_scale: (f32, f32),
     },
     Folder {
         dirs: Vec<PathBuf>,
@@ -96,10 +105,17 @@ impl DataSource {
             DataConfig::Sim {
                 lidar_fraction,
                 meshes,
+                motion_scale,
             } => {
                 if !(0.0..=1.0).contains(lidar_fraction) {
                     return Err(TrainError::Config(format!(
                         "lidar fraction {lidar_fraction} is outside [0, 1]"
+                    )));
+                }
+                let (lo, hi) = *motion_scale;
+                if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi && hi <= 10.0) {
+                    return Err(TrainError::Config(format!(
+                        "motion scale {lo}..{hi}: give 0 < low <= high <= 10"
                     )));
                 }
                 let library = match meshes {
@@ -112,6 +128,7 @@ impl DataSource {
                         library,
                         ..SimConfig::default()
                     }),
+                    motion_scale: *motion_scale,
                 })
             }
             DataConfig::Folder { root } => {
@@ -134,6 +151,7 @@ impl DataSource {
             Self::Sim {
                 lidar_fraction,
                 sim,
+                motion_scale: (lo, hi),
             } => {
                 let mut rng = ChaCha8Rng::seed_from_u64(mix(seed ^ 0x5eed));
                 let kind = if rng.random::<f64>() < *lidar_fraction {
@@ -141,10 +159,21 @@ impl DataSource {
                 } else {
                     SimKind::Things
                 };
-                Ok((
-                    rcp_sim::generate_flow_detail(kind.scene_kind(), seed, sim).sample,
-                    Some(kind),
-                ))
+                let sample = if lo < hi {
+                    let factor = rng.random_range(*lo..=*hi);
+                    let scaled = sim.as_ref().clone().with_motion_scale(factor);
+                    rcp_sim::generate_flow_detail(kind.scene_kind(), seed, &scaled).sample
+                } else {
+                    let scaled;
+                    let cfg = if *lo == 1.0 {
+                        sim.as_ref()
+                    } else {
+                        scaled = sim.as_ref().clone().with_motion_scale(*lo);
+                        &scaled
+                    };
+                    rcp_sim::generate_flow_detail(kind.scene_kind(), seed, cfg).sample
+                };
+                Ok((sample, Some(kind)))
             }
             Self::Folder { dirs } => {
                 let i = (mix(seed) % dirs.len() as u64) as usize;
@@ -310,6 +339,7 @@ mod tests {
             DataSource::open(&DataConfig::Sim {
                 lidar_fraction: 0.0,
                 meshes,
+                motion_scale: (1.0, 1.0),
             })
             .unwrap()
         };
@@ -339,6 +369,7 @@ mod tests {
         let err = DataSource::open(&DataConfig::Sim {
             lidar_fraction: 0.5,
             meshes: Some(d.path().to_path_buf()),
+            motion_scale: (1.0, 1.0),
         })
         .err()
         .expect("an empty mesh directory must be an error");
@@ -355,9 +386,53 @@ mod tests {
             cfg,
             DataConfig::Sim {
                 lidar_fraction: 0.5,
-                meshes: None
+                meshes: None,
+                motion_scale: (1.0, 1.0),
             }
         );
+    }
+
+    #[test]
+    fn a_motion_scale_range_draws_harder_scenes_per_sample() {
+        let open = |motion_scale| {
+            DataSource::open(&DataConfig::Sim {
+                lidar_fraction: 0.5,
+                meshes: None,
+                motion_scale,
+            })
+            .unwrap()
+        };
+        let (plain, ranged) = (open((1.0, 1.0)), open((1.5, 3.0)));
+        let flow = |s: &FlowSample| -> f32 {
+            s.pc1
+                .iter()
+                .zip(&s.pc2)
+                .map(|(a, b)| (0..3).map(|k| (b[k] - a[k]).powi(2)).sum::<f32>().sqrt())
+                .sum::<f32>()
+                / s.pc1.len() as f32
+        };
+        for seed in 0..4 {
+            let (a, ka) = plain.sample(seed).unwrap();
+            let (b, kb) = ranged.sample(seed).unwrap();
+            assert_eq!(ka, kb, "the scale must not change the scene kind");
+            assert_eq!(b, ranged.sample(seed).unwrap().0, "not deterministic");
+            assert!(
+                flow(&b) > 1.2 * flow(&a),
+                "seed {seed}: {} vs {}",
+                flow(&b),
+                flow(&a)
+            );
+        }
+        for bad in [(0.0, 1.0), (2.0, 1.0), (1.0, f32::NAN), (1.0, 11.0)] {
+            let err = DataSource::open(&DataConfig::Sim {
+                lidar_fraction: 0.5,
+                meshes: None,
+                motion_scale: bad,
+            })
+            .err()
+            .expect("a bad motion scale must be refused");
+            assert!(err.to_string().contains("motion scale"), "{err}");
+        }
     }
 
     #[test]

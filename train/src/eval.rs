@@ -19,11 +19,13 @@ use crate::pictures::{draw_pair_picture, error_color};
 pub enum EvalSource {
     /// HPLFlowNet folders (sorted); pair `i` draws its points with seed `mix(seed + i)`.
     Folders { dirs: Vec<PathBuf>, seed: u64 },
-    /// `count` simulated pairs with held-out seeds `held_out_seed(seed, i)`.
+    /// `count` simulated pairs with held-out seeds `held_out_seed(seed, i)`, their motions
+    /// scaled by `motion_scale` (1: the default generator).
     Sim {
         kind: SimKind,
         count: usize,
         seed: u64,
+        motion_scale: f32,
     },
 }
 
@@ -53,9 +55,15 @@ impl EvalSource {
                     draw_pair(&s, points, mix(seed.wrapping_add(i as u64))),
                 ))
             }
-            Self::Sim { kind, seed, .. } => {
+            Self::Sim {
+                kind,
+                seed,
+                motion_scale,
+                ..
+            } => {
                 let s = held_out_seed(*seed, i as u64);
-                let sample = rcp_sim::generate_flow_sample(kind.scene_kind(), s);
+                let cfg = rcp_sim::SimConfig::default().with_motion_scale(*motion_scale);
+                let sample = rcp_sim::generate_flow_detail(kind.scene_kind(), s, &cfg).sample;
                 Ok((
                     format!("{}-{i:04}", kind.name()),
                     draw_pair(&sample, points, s),

@@ -278,3 +278,36 @@ fn sinkhorn_override_is_applied_and_reported() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--sinkhorn-gamma -1"));
 }
+
+#[test]
+fn motion_scale_makes_a_harder_split_and_is_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = repo_file("weights/rcp-flow.safetensors");
+    let zero_epe = |doc: &Value| metric(&doc["summary"]["zero"], "epe3d");
+    let plain = tiny_flow_eval(dir.path(), &weights, &[]);
+    let hard = tiny_flow_eval(dir.path(), &weights, &["--motion-scale", "2.5"]);
+    assert_eq!(plain["motion_scale"], 1.0);
+    assert_eq!(hard["motion_scale"], 2.5);
+    assert!(
+        hard["title"].as_str().unwrap().contains("motions x2.5"),
+        "{}",
+        hard["title"]
+    );
+    // zero flow's error is the mean true flow: larger motions, larger error
+    assert!(
+        zero_epe(&hard) > 1.5 * zero_epe(&plain),
+        "{} vs {}",
+        zero_epe(&hard),
+        zero_epe(&plain)
+    );
+    for bad in ["0", "-1", "nan", "11"] {
+        let flag = format!("--motion-scale={bad}");
+        let out = rcp_eval(dir.path(), &["--sim", "things", "--count", "1", &flag]);
+        assert!(!out.status.success(), "--motion-scale {bad} was accepted");
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains("--motion-scale"),
+            "{bad}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}

@@ -23,6 +23,7 @@ fn start_only_flags_are_refused_with_resume_and_export() {
         (&["--resume"][..], &["--norm-from-input"][..]),
         (&["--resume"][..], &["--released-start"][..]),
         (&["--resume"][..], &["--matching-weight", "0.5"][..]),
+        (&["--resume"][..], &["--motion-scale", "1,2"][..]),
         (
             &["--export", "w.safetensors"][..],
             &["--norm-from-input"][..],

@@ -58,6 +58,10 @@ struct Args {
     /// Number of pairs (simulated split; with --data, at most this many of the folders).
     #[arg(long)]
     count: Option<usize>,
+    /// Simulated split: every motion (objects', camera, ego, cars) this many times as large, a
+    /// harder split than the default generator's (1).
+    #[arg(long, default_value_t = 1.0, conflicts_with = "data")]
+    motion_scale: f32,
     /// Seed of the held-out split (simulated) or of the point drawing (folders).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -161,11 +165,20 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
             }
             EvalSource::Folders { dirs, seed: a.seed }
         }
-        (None, Some(kind)) => EvalSource::Sim {
-            kind,
-            count: a.count.unwrap_or(20),
-            seed: a.seed,
-        },
+        (None, Some(kind)) => {
+            if !(a.motion_scale.is_finite() && a.motion_scale > 0.0 && a.motion_scale <= 10.0) {
+                bail!(
+                    "--motion-scale {}: give a factor in (0, 10]",
+                    a.motion_scale
+                );
+            }
+            EvalSource::Sim {
+                kind,
+                count: a.count.unwrap_or(20),
+                seed: a.seed,
+                motion_scale: a.motion_scale,
+            }
+        }
         _ => bail!("give either --data DIR or --sim things|lidar"),
     };
     if !(rcp_model::MIN_POINTS..=rcp_model::MAX_POINTS).contains(&a.points) {
@@ -233,6 +246,12 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
     let summary = summarize(&results, &opts);
     let title = match &a.data {
         Some(root) => format!("{}", root.display()),
+        None if a.motion_scale != 1.0 => format!(
+            "simulated {} split, seed {}, motions x{}",
+            a.sim.map(|k| k.name()).unwrap_or("?"),
+            a.seed,
+            a.motion_scale
+        ),
         None => format!(
             "simulated {} split, seed {}",
             a.sim.map(|k| k.name()).unwrap_or("?"),
@@ -250,6 +269,7 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
         let doc = serde_json::json!({
             "title": title,
             "batch_norm": if batch_stats { "input" } else { "running" },
+            "motion_scale": a.motion_scale,
             "sinkhorn_iterations": sinkhorn_iterations,
             "sinkhorn_gamma": a.sinkhorn_gamma,
             "weights": weights.display().to_string(),

@@ -63,6 +63,10 @@ struct Args {
     /// run needs the same directory.
     #[arg(long, value_name = "DIR", conflicts_with = "data")]
     meshes: Option<PathBuf>,
+    /// Scale every simulated scene's motions by a factor drawn uniformly from LOW,HIGH (one
+    /// value: that factor); 1 is the default generator. Stored in the checkpoint.
+    #[arg(long, value_name = "LOW[,HIGH]", value_delimiter = ',', num_args = 1..=2, conflicts_with = "data")]
+    motion_scale: Option<Vec<f32>>,
     /// Share of LiDAR-like scenes among the simulated ones (the rest is things-like).
     #[arg(long, default_value_t = 0.5)]
     lidar_fraction: f64,
@@ -143,6 +147,12 @@ fn build_config(a: &Args) -> anyhow::Result<TrainConfig> {
         None => DataConfig::Sim {
             lidar_fraction: a.lidar_fraction,
             meshes: a.meshes.clone(),
+            motion_scale: match a.motion_scale.as_deref() {
+                None => (1.0, 1.0),
+                Some([one]) => (*one, *one),
+                Some([lo, hi]) => (*lo, *hi),
+                Some(_) => bail!("--motion-scale takes LOW or LOW,HIGH"),
+            },
         },
     };
     let iterations = a.iterations.unwrap_or(p.iterations);
@@ -179,6 +189,7 @@ fn main() -> anyhow::Result<()> {
             ("--released-start", args.released_start),
             ("--matching-weight", args.matching_weight.is_some()),
             ("--meshes", args.meshes.is_some()),
+            ("--motion-scale", args.motion_scale.is_some()),
         ];
         if let Some((flag, _)) = fixed.iter().find(|(_, given)| *given) {
             bail!(
