@@ -23,8 +23,11 @@ use std::path::Path;
 /// a linear ramp of the rotation limit from `start_angle_deg` at step 0 to `max_angle_deg` at
 /// step `angle_ramp_steps` (absolute optimiser steps, so a resumed run continues the ramp), so
 /// that the network first meets rotations small enough for closest points to be informative.
+/// The crop is ramped the same way, from `start_keep` at step 0 to `keep` at step
+/// `keep_ramp_steps`, because partial overlap is what the iterations learn last.
 /// Stored in the checkpoint's metadata (keys `protocol.*`; absent = the full protocol, the runs
-/// before it existed). Validation always uses the full protocol.
+/// before it existed; an absent crop ramp = `keep` from the first step). Validation always uses
+/// the full protocol.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrainProtocol {
     pub max_angle_deg: f64,
@@ -32,6 +35,8 @@ pub struct TrainProtocol {
     pub angle_ramp_steps: u64,
     pub keep: f32,
     pub noise_sigma: f32,
+    pub start_keep: f32,
+    pub keep_ramp_steps: u64,
 }
 
 impl Default for TrainProtocol {
@@ -44,16 +49,20 @@ impl Default for TrainProtocol {
             angle_ramp_steps: 0,
             keep: p.keep,
             noise_sigma: p.noise_sigma,
+            start_keep: p.keep,
+            keep_ramp_steps: 0,
         }
     }
 }
 
-const PROTOCOL_KEYS: [&str; 5] = [
+const PROTOCOL_KEYS: [&str; 7] = [
     "protocol.max_angle_deg",
     "protocol.start_angle_deg",
     "protocol.angle_ramp_steps",
     "protocol.keep",
     "protocol.noise_sigma",
+    "protocol.start_keep",
+    "protocol.keep_ramp_steps",
 ];
 
 impl TrainProtocol {
@@ -72,8 +81,10 @@ impl TrainProtocol {
                 return bad(what, format!("{a} deg"), "in [0, 90] degrees");
             }
         }
-        if !(self.keep.is_finite() && self.keep > 0.0 && self.keep <= 1.0) {
-            return bad("keep", self.keep.to_string(), "in (0, 1]");
+        for (what, k) in [("keep", self.keep), ("start keep", self.start_keep)] {
+            if !(k.is_finite() && k > 0.0 && k <= 1.0) {
+                return bad(what, k.to_string(), "in (0, 1]");
+            }
         }
         if !(self.noise_sigma.is_finite() && (0.0..=0.1).contains(&self.noise_sigma)) {
             return bad("noise sigma", self.noise_sigma.to_string(), "in [0, 0.1]");
@@ -90,11 +101,20 @@ impl TrainProtocol {
         self.start_angle_deg + (self.max_angle_deg - self.start_angle_deg) * f
     }
 
+    /// Share of each cloud kept at step `step` (the crop ramp).
+    pub fn keep_at(&self, step: u64) -> f32 {
+        if step >= self.keep_ramp_steps {
+            return self.keep;
+        }
+        let f = (step as f64 / self.keep_ramp_steps as f64) as f32;
+        self.start_keep + (self.keep - self.start_keep) * f
+    }
+
     /// The generator's settings for step `step` (everything else as the evaluation protocol).
     pub fn pose_config(&self, step: u64) -> rcp_sim::PoseConfig {
         rcp_sim::PoseConfig {
             max_angle_deg: self.angle_at(step),
-            keep: self.keep,
+            keep: self.keep_at(step),
             noise_sigma: self.noise_sigma,
             ..rcp_sim::PoseConfig::default()
         }
@@ -112,6 +132,8 @@ impl TrainProtocol {
             self.angle_ramp_steps.to_string(),
             self.keep.to_string(),
             self.noise_sigma.to_string(),
+            self.start_keep.to_string(),
+            self.keep_ramp_steps.to_string(),
         ];
         PROTOCOL_KEYS
             .iter()
@@ -124,18 +146,93 @@ impl TrainProtocol {
     pub fn from_metadata(md: &HashMap<String, String>) -> Result<Self, PoseError> {
         use crate::weights::parse as get;
         let d = Self::default();
+        let keep = get(md, PROTOCOL_KEYS[3], d.keep)?;
         let p = Self {
             max_angle_deg: get(md, PROTOCOL_KEYS[0], d.max_angle_deg)?,
             start_angle_deg: get(md, PROTOCOL_KEYS[1], d.start_angle_deg)?,
             angle_ramp_steps: get(md, PROTOCOL_KEYS[2], d.angle_ramp_steps)?,
-            keep: get(md, PROTOCOL_KEYS[3], d.keep)?,
+            keep,
             noise_sigma: get(md, PROTOCOL_KEYS[4], d.noise_sigma)?,
+            // checkpoints before the crop ramp crop at `keep` from the first step
+            start_keep: get(md, PROTOCOL_KEYS[5], keep)?,
+            keep_ramp_steps: get(md, PROTOCOL_KEYS[6], d.keep_ramp_steps)?,
         };
         p.check().map_err(|e| PoseError::Metadata {
             key: "protocol.*".into(),
             problem: e.to_string(),
         })?;
         Ok(p)
+    }
+}
+
+/// Exponential moving average of every network variable (batch-norm running estimates
+/// included), updated after each optimiser step: `ema = decay * ema + (1 - decay) * weights`.
+/// Single-pair steps make consecutive checkpoints differ by up to 12 degrees on the selection
+/// split (session 4); the average is what validation and the exported weights use.
+pub struct Ema {
+    decay: f64,
+    shadow: HashMap<String, Tensor>,
+}
+
+/// Metadata key of the EMA decay in checkpoints (absent = no EMA) and prefix of its tensors.
+pub const EMA_DECAY_KEY: &str = "ema_decay";
+pub const EMA_PREFIX: &str = "ema.";
+/// Metadata key of [`Trainer::pairs_per_step`] in checkpoints (absent = 1).
+pub const PAIRS_PER_STEP_KEY: &str = "pairs_per_step";
+/// Most pairs one optimiser step may accumulate (each holds its graph only during its backward).
+pub const MAX_PAIRS_PER_STEP: usize = 64;
+
+fn check_decay(decay: f64) -> Result<(), PoseError> {
+    if decay.is_finite() && decay > 0.0 && decay < 1.0 {
+        Ok(())
+    } else {
+        Err(PoseError::Input(format!(
+            "EMA decay {decay}: must be in (0, 1)"
+        )))
+    }
+}
+
+impl Ema {
+    /// Starts the average at the current weights.
+    fn start(varmap: &VarMap, decay: f64) -> Result<Self, PoseError> {
+        check_decay(decay)?;
+        let shadow = varmap_tensors(varmap)
+            .into_iter()
+            .map(|(n, t)| Ok((n, t.copy()?)))
+            .collect::<Result<_, candle_core::Error>>()?;
+        Ok(Self { decay, shadow })
+    }
+
+    pub fn decay(&self) -> f64 {
+        self.decay
+    }
+
+    /// The averaged value of variable `name`.
+    pub fn get(&self, name: &str) -> Option<&Tensor> {
+        self.shadow.get(name)
+    }
+
+    fn update(&mut self, varmap: &VarMap) -> Result<(), PoseError> {
+        let data = varmap.data().lock().expect("VarMap mutex");
+        for (name, var) in data.iter() {
+            let old = self
+                .shadow
+                .get(name)
+                .ok_or_else(|| PoseError::MissingTensor(format!("{EMA_PREFIX}{name}")))?;
+            // detached: the average must not chain a graph through every step
+            let new = (old.affine(self.decay, 0.0)?
+                + var.as_tensor().affine(1.0 - self.decay, 0.0)?)?
+            .detach();
+            self.shadow.insert(name.clone(), new);
+        }
+        Ok(())
+    }
+
+    fn tensors(&self) -> Vec<(String, Tensor)> {
+        self.shadow
+            .iter()
+            .map(|(n, t)| (n.clone(), t.clone()))
+            .collect()
     }
 }
 
@@ -150,6 +247,11 @@ pub struct Trainer {
     /// How the training pairs are drawn; see [`TrainProtocol`] (set with
     /// [`Trainer::with_protocol`], restored by [`Trainer::resume`]).
     pub protocol: TrainProtocol,
+    /// Average of the weights ([`Trainer::enable_ema`]; stored in the checkpoint).
+    pub ema: Option<Ema>,
+    /// Pairs whose gradients one optimiser step averages (gradient accumulation; stored in
+    /// the checkpoint). 1 = one pair per step, as every run before session 5.
+    pub pairs_per_step: usize,
 }
 
 /// Metadata key of [`Trainer::matching_weight`] in checkpoints.
@@ -206,7 +308,62 @@ impl Trainer {
             opt,
             matching_weight,
             protocol: TrainProtocol::default(),
+            ema: None,
+            pairs_per_step: 1,
         })
+    }
+
+    /// Keeps an exponential moving average of the weights from now on, starting at the current
+    /// weights. Changing the decay of an average that already runs is an error.
+    pub fn enable_ema(&mut self, decay: f64) -> Result<(), PoseError> {
+        match &self.ema {
+            Some(e) if e.decay == decay => Ok(()),
+            Some(e) => Err(PoseError::Input(format!(
+                "the run's EMA has decay {}, not {decay}",
+                e.decay
+            ))),
+            None => {
+                self.ema = Some(Ema::start(&self.varmap, decay)?);
+                Ok(())
+            }
+        }
+    }
+
+    /// Sets how many pairs each optimiser step averages (1..=[`MAX_PAIRS_PER_STEP`]).
+    pub fn set_pairs_per_step(&mut self, n: usize) -> Result<(), PoseError> {
+        if !(1..=MAX_PAIRS_PER_STEP).contains(&n) {
+            return Err(PoseError::Input(format!(
+                "pairs per step {n}: must be in 1..={MAX_PAIRS_PER_STEP}"
+            )));
+        }
+        self.pairs_per_step = n;
+        Ok(())
+    }
+
+    /// Runs `f` on the network holding the averaged weights (the plain weights when there is
+    /// no average), then puts the trained weights back, also when `f` fails.
+    pub fn with_ema_weights<T>(
+        &self,
+        f: impl FnOnce(&RcpPoseNet) -> Result<T, PoseError>,
+    ) -> Result<T, PoseError> {
+        let Some(ema) = &self.ema else {
+            return f(&self.net);
+        };
+        let data = self.varmap.data().lock().expect("VarMap mutex");
+        let mut trained = Vec::with_capacity(data.len());
+        for (name, var) in data.iter() {
+            let avg = ema
+                .get(name)
+                .ok_or_else(|| PoseError::MissingTensor(format!("{EMA_PREFIX}{name}")))?;
+            trained.push((var.clone(), var.as_tensor().copy()?));
+            var.set(avg)?;
+        }
+        drop(data);
+        let out = f(&self.net);
+        for (var, t) in trained {
+            var.set(&t)?;
+        }
+        out
     }
 
     /// Draws the training pairs from `protocol` instead of the full protocol.
@@ -233,6 +390,37 @@ impl Trainer {
                 })?;
             opt.load_moments(&w.others, MOMENT_PREFIX, step)?;
         }
+        let ema = match w.metadata.get(EMA_DECAY_KEY) {
+            None => None,
+            Some(v) => {
+                let decay: f64 = v.parse().map_err(|_| PoseError::Metadata {
+                    key: EMA_DECAY_KEY.into(),
+                    problem: format!("cannot parse `{v}`"),
+                })?;
+                check_decay(decay).map_err(|e| PoseError::Metadata {
+                    key: EMA_DECAY_KEY.into(),
+                    problem: e.to_string(),
+                })?;
+                let mut shadow = HashMap::with_capacity(w.tensors.len());
+                for name in w.tensors.keys() {
+                    let key = format!("{EMA_PREFIX}{name}");
+                    let t = w
+                        .others
+                        .get(&key)
+                        .ok_or_else(|| PoseError::MissingTensor(key.clone()))?;
+                    if t.dims() != w.tensors[name].dims() {
+                        return Err(PoseError::WrongShape {
+                            name: key,
+                            expected: w.tensors[name].dims().to_vec(),
+                            found: t.dims().to_vec(),
+                        });
+                    }
+                    shadow.insert(name.clone(), t.clone());
+                }
+                Some(Ema { decay, shadow })
+            }
+        };
+        let pairs_per_step: usize = crate::weights::parse(&w.metadata, PAIRS_PER_STEP_KEY, 1)?;
         let matching_weight = match w.metadata.get(MATCHING_WEIGHT_KEY) {
             None => 0.0,
             Some(v) => v
@@ -245,13 +433,21 @@ impl Trainer {
                 })?,
         };
         let protocol = TrainProtocol::from_metadata(&w.metadata)?;
-        Ok(Self {
+        let mut tr = Self {
             net,
             varmap,
             opt,
             matching_weight,
             protocol,
-        })
+            ema,
+            pairs_per_step: 1,
+        };
+        tr.set_pairs_per_step(pairs_per_step)
+            .map_err(|e| PoseError::Metadata {
+                key: PAIRS_PER_STEP_KEY.into(),
+                problem: e.to_string(),
+            })?;
+        Ok(tr)
     }
 
     pub fn step_count(&self) -> u64 {
@@ -263,7 +459,8 @@ impl Trainer {
         self.opt.skip_step();
     }
 
-    /// Checkpoint: weights (F32) + AdamW moments (bf16, to keep the file small) + step.
+    /// Checkpoint: weights (F32) + AdamW moments (bf16, to keep the file small) + step, and
+    /// the EMA (F32, `ema.<var>`) with its decay when there is one.
     pub fn save_checkpoint(
         &self,
         path: &Path,
@@ -274,13 +471,23 @@ impl Trainer {
             t.push((n, m.to_dtype(DType::BF16)?));
         }
         let mut md = extra.clone();
+        if let Some(ema) = &self.ema {
+            t.extend(
+                ema.tensors()
+                    .into_iter()
+                    .map(|(n, x)| (format!("{EMA_PREFIX}{n}"), x)),
+            );
+            md.insert(EMA_DECAY_KEY.into(), ema.decay.to_string());
+        }
+        md.insert(PAIRS_PER_STEP_KEY.into(), self.pairs_per_step.to_string());
         md.insert("step".into(), self.step_count().to_string());
         md.insert(MATCHING_WEIGHT_KEY.into(), self.matching_weight.to_string());
         md.extend(self.protocol.to_metadata());
         save_tensors(t, self.net.config(), path, &md)
     }
 
-    /// Weights only (what the daemon ships).
+    /// Weights only (what the daemon ships): the EMA when the run keeps one (metadata
+    /// `weights` = `ema`), else the trained weights.
     pub fn save_weights(
         &self,
         path: &Path,
@@ -288,7 +495,14 @@ impl Trainer {
     ) -> Result<(), PoseError> {
         let mut md = extra.clone();
         md.insert("step".into(), self.step_count().to_string());
-        save_pose_weights(&self.varmap, self.net.config(), path, &md)
+        match &self.ema {
+            Some(ema) => {
+                md.insert("weights".into(), "ema".into());
+                md.insert(EMA_DECAY_KEY.into(), ema.decay.to_string());
+                save_tensors(ema.tensors(), self.net.config(), path, &md)
+            }
+            None => save_pose_weights(&self.varmap, self.net.config(), path, &md),
+        }
     }
 
     /// Forward, backward and one AdamW update on one pair. A non-finite loss or gradient
@@ -300,6 +514,66 @@ impl Trainer {
         lr: f64,
         clip: Option<f64>,
     ) -> Result<StepOutcome, PoseError> {
+        self.step_many(std::slice::from_ref(pair), iterations, lr, clip)
+    }
+
+    /// One AdamW update on the mean loss of `pairs` (gradient accumulation: one pair's graph
+    /// at a time, so memory does not grow with the count; each cloud keeps its own batch-norm
+    /// statistics as in a single-pair step). The outcome's losses are means over the pairs.
+    /// A non-finite loss or gradient skips the update and is returned as an error; the EMA,
+    /// if any, follows every update.
+    pub fn step_many(
+        &mut self,
+        pairs: &[PosePair],
+        iterations: usize,
+        lr: f64,
+        clip: Option<f64>,
+    ) -> Result<StepOutcome, PoseError> {
+        if pairs.is_empty() || pairs.len() > MAX_PAIRS_PER_STEP {
+            return Err(PoseError::Input(format!(
+                "{} pairs in one step: must be 1..={MAX_PAIRS_PER_STEP}",
+                pairs.len()
+            )));
+        }
+        let share = 1.0 / pairs.len() as f64;
+        let mut acc = candle_core::backprop::GradStore::default();
+        let mut mean = StepOutcome {
+            loss: 0.0,
+            last: 0.0,
+            grad_norm: 0.0,
+            matching: 0.0,
+            initial: 0.0,
+            identity: 0.0,
+            block_grad_norms: Vec::new(),
+        };
+        for pair in pairs {
+            let (total, o) = self.pair_loss(pair, iterations)?;
+            let grads = if pairs.len() == 1 {
+                total.backward()?
+            } else {
+                total.affine(share, 0.0)?.backward()?
+            };
+            self.accumulate(&mut acc, grads)?;
+            mean.loss += o.loss * share;
+            mean.last += o.last * share;
+            mean.matching += o.matching * share;
+            mean.initial += o.initial * share;
+            mean.identity += o.identity * share;
+        }
+        mean.block_grad_norms = self.block_grad_norms(&acc)?;
+        mean.grad_norm = self.opt.step(&acc, lr, clip)?.grad_norm;
+        if let Some(ema) = &mut self.ema {
+            ema.update(&self.varmap)?;
+        }
+        Ok(mean)
+    }
+
+    /// The summed loss of one pair (with the correspondence term) and its parts.
+    fn pair_loss(
+        &self,
+        pair: &PosePair,
+        iterations: usize,
+    ) -> Result<(Tensor, StepOutcome), PoseError> {
         let m = pair
             .transform
             .ok_or_else(|| PoseError::Input("training pair without transform".into()))?;
@@ -318,25 +592,46 @@ impl Trainer {
             total = (total + matching.affine(self.matching_weight, 0.0)?)?;
         }
         let loss = total.to_scalar::<f32>()? as f64;
+        if !loss.is_finite() {
+            return Err(PoseError::Input(format!("non-finite loss {loss}")));
+        }
         let last = losses.last().expect("a loss").to_scalar::<f32>()? as f64;
         let initial = losses[0].to_scalar::<f32>()? as f64;
         let identity =
             crate::net::mean_distance(&src, &truth.apply(&src)?)?.to_scalar::<f32>()? as f64;
-        if !loss.is_finite() {
-            return Err(PoseError::Input(format!("non-finite loss {loss}")));
+        Ok((
+            total,
+            StepOutcome {
+                loss,
+                last,
+                grad_norm: 0.0,
+                matching: matching_loss,
+                initial,
+                identity,
+                block_grad_norms: Vec::new(),
+            },
+        ))
+    }
+
+    /// Adds the variables' gradients of `grads` into `acc` (the rest of `grads`, the
+    /// intermediate tensors' gradients, is dropped with it).
+    fn accumulate(
+        &self,
+        acc: &mut candle_core::backprop::GradStore,
+        mut grads: candle_core::backprop::GradStore,
+    ) -> Result<(), PoseError> {
+        let data = self.varmap.data().lock().expect("VarMap mutex");
+        for var in data.values() {
+            let t = var.as_tensor();
+            if let Some(g) = grads.remove(t) {
+                let sum = match acc.get(t) {
+                    Some(a) => (a + g)?,
+                    None => g,
+                };
+                acc.insert(t, sum);
+            }
         }
-        let grads = total.backward()?;
-        let block_grad_norms = self.block_grad_norms(&grads)?;
-        let grad_norm = self.opt.step(&grads, lr, clip)?.grad_norm;
-        Ok(StepOutcome {
-            loss,
-            last,
-            grad_norm,
-            matching: matching_loss,
-            initial,
-            identity,
-            block_grad_norms,
-        })
+        Ok(())
     }
 
     /// Gradient norm per top-level block (first component of the variable name).
@@ -376,8 +671,28 @@ pub fn training_pair(seed: u64, index: u64) -> PosePair {
 /// Training pair number `index` drawn with `protocol` at step `index`. With the default
 /// protocol it is the pair [`training_pair`] always gave (same generator seed and settings).
 pub fn training_pair_with(seed: u64, index: u64, protocol: &TrainProtocol) -> PosePair {
+    pair_drawn(seed, index, &protocol.pose_config(index))
+}
+
+/// The `per_step` pairs of optimiser step `step`: pair numbers `step * per_step ..` drawn with
+/// the protocol at `step`. One pair per step gives [`training_pair_with`]`(seed, step, ..)`,
+/// so the runs before gradient accumulation keep their data stream.
+pub fn training_pairs_for_step(
+    seed: u64,
+    step: u64,
+    per_step: usize,
+    protocol: &TrainProtocol,
+) -> Vec<PosePair> {
+    let pose = protocol.pose_config(step);
+    let first = step.wrapping_mul(per_step as u64);
+    (0..per_step as u64)
+        .map(|k| pair_drawn(seed, first.wrapping_add(k), &pose))
+        .collect()
+}
+
+fn pair_drawn(seed: u64, index: u64, pose: &rcp_sim::PoseConfig) -> PosePair {
     let cfg = SimConfig {
-        pose: protocol.pose_config(index),
+        pose: pose.clone(),
         ..SimConfig::default()
     };
     generate_pose_detail(
@@ -702,5 +1017,269 @@ mod tests {
             est.pose(&p.src[..10], &p.tgt, 1),
             Err(PoseError::Input(_))
         ));
+    }
+
+    #[test]
+    fn crop_ramp_goes_from_start_keep_to_keep_and_old_checkpoints_crop_at_keep() {
+        let p = TrainProtocol {
+            start_keep: 1.0,
+            keep: 0.7,
+            keep_ramp_steps: 1000,
+            ..TrainProtocol::default()
+        };
+        assert_eq!(p.keep_at(0), 1.0);
+        assert!((p.keep_at(500) - 0.85).abs() < 1e-6);
+        assert_eq!(p.keep_at(1000), 0.7);
+        assert_eq!(p.keep_at(9000), 0.7);
+        assert!(!p.is_full_at(999) && p.is_full_at(1000));
+        // whole clouds at the start, 70 % crops at the end of the ramp
+        assert_eq!(training_pair_with(3, 0, &p).src.len(), 2048);
+        assert_eq!(training_pair_with(3, 1000, &p).src.len(), 1434);
+        // stored and restored with the rest of the protocol
+        let md: HashMap<String, String> = p.to_metadata().into_iter().collect();
+        assert_eq!(TrainProtocol::from_metadata(&md).unwrap(), p);
+        // a session-4 checkpoint (no crop-ramp keys) crops at its keep from the first step
+        let mut old = md.clone();
+        old.remove("protocol.start_keep");
+        old.remove("protocol.keep_ramp_steps");
+        old.insert("protocol.keep".into(), "0.8".into());
+        let back = TrainProtocol::from_metadata(&old).unwrap();
+        assert_eq!((back.start_keep, back.keep_ramp_steps), (0.8, 0));
+        assert_eq!(back.keep_at(0), 0.8);
+        let bad = TrainProtocol {
+            start_keep: 0.0,
+            ..p.clone()
+        };
+        assert!(bad.check().is_err());
+        let mut bad_md = md;
+        bad_md.insert("protocol.start_keep".into(), "1.5".into());
+        assert!(TrainProtocol::from_metadata(&bad_md).is_err());
+    }
+
+    #[test]
+    fn pairs_of_a_step_are_distinct_and_one_per_step_keeps_the_old_stream() {
+        let p = TrainProtocol::default();
+        let one = training_pairs_for_step(5, 9, 1, &p);
+        assert_eq!(one.len(), 1);
+        assert_eq!(one[0].src, training_pair_with(5, 9, &p).src);
+        let four = training_pairs_for_step(5, 9, 4, &p);
+        let next = training_pairs_for_step(5, 10, 4, &p);
+        let all: Vec<&PosePair> = four.iter().chain(next.iter()).collect();
+        for (i, a) in all.iter().enumerate() {
+            for b in &all[i + 1..] {
+                assert_ne!(a.src, b.src);
+            }
+        }
+        // pair numbers step * 4 + k
+        assert_eq!(four[3].src, training_pair_with(5, 39, &p).src);
+    }
+
+    fn trainable_values(tr: &Trainer) -> Vec<(String, Vec<f32>)> {
+        let mut v: Vec<(String, Vec<f32>)> = varmap_tensors(&tr.varmap)
+            .into_iter()
+            .filter(|(n, _)| !n.contains("running_"))
+            .map(|(n, t)| (n, t.flatten_all().unwrap().to_vec1().unwrap()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    fn start_trainer() -> Trainer {
+        Trainer::new(
+            &PoseConfig::training_start(),
+            4,
+            AdamWConfig::default(),
+            0.3,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn accumulated_steps_average_the_pairs_gradients() {
+        let p = tiny_pair();
+        let mut q = generate_pose_pair(ShapeSplit::Train, 12);
+        q.src.truncate(256);
+        q.tgt.truncate(256);
+        // the same pair twice is one step on it: the gradient is the mean, not the sum
+        let mut single = start_trainer();
+        let mut twice = start_trainer();
+        let a = single.step(&p, 1, 1e-3, None).unwrap();
+        let b = twice
+            .step_many(&[p.clone(), p.clone()], 1, 1e-3, None)
+            .unwrap();
+        assert!(
+            (a.grad_norm - b.grad_norm).abs() <= 1e-5 * a.grad_norm,
+            "{a:?} {b:?}"
+        );
+        assert!((a.loss - b.loss).abs() <= 1e-6 * a.loss);
+        for ((n, x), (_, y)) in trainable_values(&single)
+            .iter()
+            .zip(trainable_values(&twice).iter())
+        {
+            let d = x
+                .iter()
+                .zip(y)
+                .map(|(u, v)| (u - v).abs())
+                .fold(0.0, f32::max);
+            assert!(d < 1e-6, "{n}: {d}");
+        }
+        // two different pairs: losses are the mean of each pair's, the gradient norm is that of
+        // the mean gradient (below the larger single one, above zero)
+        let lp = start_trainer().step(&p, 1, 1e-3, None).unwrap();
+        let lq = start_trainer().step(&q, 1, 1e-3, None).unwrap();
+        let both = start_trainer()
+            .step_many(&[p.clone(), q.clone()], 1, 1e-3, None)
+            .unwrap();
+        assert!((both.loss - 0.5 * (lp.loss + lq.loss)).abs() < 1e-5 * both.loss);
+        assert!((both.last - 0.5 * (lp.last + lq.last)).abs() < 1e-5);
+        assert!(both.grad_norm <= 0.5 * (lp.grad_norm + lq.grad_norm) * (1.0 + 1e-5));
+        assert!(both.grad_norm > 0.0);
+        assert!(start_trainer().step_many(&[], 1, 1e-3, None).is_err());
+        let mut tr = start_trainer();
+        assert!(tr.set_pairs_per_step(0).is_err());
+        assert!(tr.set_pairs_per_step(MAX_PAIRS_PER_STEP + 1).is_err());
+        tr.set_pairs_per_step(3).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ck.safetensors");
+        tr.save_checkpoint(&path, &HashMap::new()).unwrap();
+        let back = Trainer::resume(&path, AdamWConfig::default()).unwrap();
+        assert_eq!(back.pairs_per_step, 3);
+    }
+
+    #[test]
+    fn ema_follows_the_weights_and_is_what_validation_and_export_use() {
+        let pair = tiny_pair();
+        let mut tr = start_trainer();
+        assert!(tr.enable_ema(1.0).is_err() && tr.enable_ema(f64::NAN).is_err());
+        tr.enable_ema(0.75).unwrap();
+        assert!(tr.enable_ema(0.9).is_err(), "the decay cannot change");
+        let before = trainable_values(&tr);
+        tr.step(&pair, 1, 1e-2, None).unwrap();
+        let after = trainable_values(&tr);
+        let ema = tr.ema.as_ref().unwrap();
+        let mut moved = 0;
+        for ((n, w0), (_, w1)) in before.iter().zip(&after) {
+            let e: Vec<f32> = ema
+                .get(n)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            for ((a, b), e) in w0.iter().zip(w1).zip(&e) {
+                assert!((0.75 * a + 0.25 * b - e).abs() < 1e-6, "{n}");
+            }
+            moved += (w0 != w1) as usize;
+        }
+        assert!(moved > 10, "{moved} variables moved");
+        // validation sees the average, and the trained weights come back afterwards (also
+        // when the validation fails)
+        let name = after
+            .iter()
+            .zip(&before)
+            .find(|(a, b)| a.1 != b.1)
+            .unwrap()
+            .0
+            .0
+            .clone();
+        let value = |tr: &Trainer| -> Vec<f32> {
+            varmap_tensors(&tr.varmap)
+                .into_iter()
+                .find(|(n, _)| *n == name)
+                .unwrap()
+                .1
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        let averaged: Vec<f32> = ema
+            .get(&name)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let trained = value(&tr);
+        let inside = tr.with_ema_weights(|_| Ok(value(&tr))).unwrap();
+        assert_eq!(inside, averaged);
+        assert_eq!(value(&tr), trained);
+        let failed: Result<(), PoseError> =
+            tr.with_ema_weights(|_| Err(PoseError::Input("fails".into())));
+        assert!(failed.is_err());
+        assert_eq!(value(&tr), trained);
+        let direct = tr
+            .net
+            .forward(&pair.src, &pair.tgt, 1, Mode::EvalInputStats)
+            .unwrap()
+            .poses
+            .last()
+            .unwrap()
+            .to_rigid()
+            .unwrap();
+        let via_ema = tr
+            .with_ema_weights(|net| {
+                Ok(net
+                    .forward(&pair.src, &pair.tgt, 1, Mode::EvalInputStats)?
+                    .poses
+                    .last()
+                    .expect("a pose")
+                    .to_rigid()?)
+            })
+            .unwrap();
+        assert_ne!(direct.translation, via_ema.translation);
+        // the checkpoint keeps the average; the exported weights are the average
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("ck.safetensors");
+        tr.save_checkpoint(&ck, &HashMap::new()).unwrap();
+        let back = Trainer::resume(&ck, AdamWConfig::default()).unwrap();
+        let back_ema = back.ema.as_ref().expect("EMA restored");
+        assert_eq!(back_ema.decay(), 0.75);
+        let restored: Vec<f32> = back_ema
+            .get(&name)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(restored, averaged);
+        assert_eq!(value(&back), trained);
+        let w = dir.path().join("w.safetensors");
+        tr.save_weights(&w, &HashMap::new()).unwrap();
+        let file = read_pose_weights(&read_file(&w).unwrap(), false).unwrap();
+        let exported: Vec<f32> = file.tensors[&name]
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(exported, averaged);
+        assert_eq!(file.metadata["weights"], "ema");
+        // a checkpoint without an average (every run before session 5) loads unchanged, and an
+        // average started on it begins at its weights
+        let plain = start_trainer();
+        let old = dir.path().join("old.safetensors");
+        plain.save_checkpoint(&old, &HashMap::new()).unwrap();
+        let mut resumed = Trainer::resume(&old, AdamWConfig::default()).unwrap();
+        assert!(resumed.ema.is_none());
+        assert_eq!(resumed.pairs_per_step, 1);
+        assert_eq!(trainable_values(&resumed), trainable_values(&plain));
+        resumed.enable_ema(0.999).unwrap();
+        let e = resumed.ema.as_ref().unwrap();
+        for (n, v) in trainable_values(&resumed) {
+            let x: Vec<f32> = e.get(&n).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(x, v, "{n}");
+        }
+        // an average that lacks a tensor is an error that names it
+        let t = varmap_tensors(&plain.varmap);
+        let md = HashMap::from([
+            (EMA_DECAY_KEY.to_string(), "0.9".to_string()),
+            ("step".to_string(), "0".to_string()),
+        ]);
+        let broken = dir.path().join("broken.safetensors");
+        save_tensors(t, plain.net.config(), &broken, &md).unwrap();
+        let err = Trainer::resume(&broken, AdamWConfig::default())
+            .err()
+            .expect("missing EMA tensors");
+        assert!(matches!(err, PoseError::MissingTensor(_)), "{err}");
     }
 }

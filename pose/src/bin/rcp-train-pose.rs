@@ -7,10 +7,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rcp_model::Mode;
 use rcp_pose::PoseConfig;
 use rcp_pose::optim::AdamWConfig;
-use rcp_pose::train::{TrainProtocol, Trainer, training_pair_with, validate_with};
+use rcp_pose::train::{TrainProtocol, Trainer, training_pairs_for_step, validate_with};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 #[global_allocator]
@@ -27,6 +29,24 @@ struct Args {
     /// Continue from <run>/checkpoint.safetensors (weights, AdamW moments, step)
     #[arg(long)]
     resume: bool,
+    /// Start this new run from another run's checkpoint: weights, AdamW moments, step,
+    /// protocol, correspondence weight and EMA continue; --ema-decay and --pairs-per-step may
+    /// be set anew
+    #[arg(long, conflicts_with_all = ["resume", "released_start", "matching_weight"])]
+    init_from: Option<PathBuf>,
+    /// Keep an exponential moving average of the weights with this decay (e.g. 0.999);
+    /// validation and the exported weights use it. Stored in the checkpoint; on --resume it
+    /// must match the checkpoint's (a checkpoint without one starts it at its weights)
+    #[arg(long)]
+    ema_decay: Option<f64>,
+    /// Pairs whose gradients each optimiser step averages (gradient accumulation) [default:
+    /// 1, or the checkpoint's]. Stored in the checkpoint; cannot change with --resume
+    #[arg(long)]
+    pairs_per_step: Option<usize>,
+    /// At every checkpoint also write the exported weights (the EMA when there is one) to
+    /// <run>/snapshots/step-<N>.safetensors, for choosing a checkpoint afterwards
+    #[arg(long)]
+    snapshots: bool,
     /// Stop after this many optimiser steps in total (including resumed ones)
     #[arg(long, default_value_t = 100_000)]
     steps: u64,
@@ -97,6 +117,14 @@ struct Args {
     /// checkpoint.
     #[arg(long)]
     noise_sigma: Option<f32>,
+    /// New runs: share kept at step 0, ramped linearly to --keep over --keep-ramp-steps
+    /// [default: --keep, no ramp]. Stored in the checkpoint.
+    #[arg(long)]
+    start_keep: Option<f32>,
+    /// New runs: the absolute step at which the crop ramp reaches --keep [default: 0]. Stored
+    /// in the checkpoint.
+    #[arg(long)]
+    keep_ramp_steps: Option<u64>,
     /// Validation (curve.csv) with each cloud's own batch-norm statistics (what batch-1
     /// training sees) even where the run's configuration says running estimates (released
     /// start; the training start validates with the cloud's own statistics anyway)
@@ -104,8 +132,11 @@ struct Args {
     val_bn_batch_stats: bool,
     /// Write the weights of the run's last checkpoint (no optimiser state, what rcpd and
     /// rcp-eval pose read) to this file and exit without training
-    #[arg(long, conflicts_with_all = ["resume", "export"])]
+    #[arg(long, conflicts_with_all = ["resume", "export", "init_from"])]
     export_weights: Option<PathBuf>,
+    /// With --export-weights: write the trained weights, not their EMA
+    #[arg(long, requires = "export_weights")]
+    export_raw: bool,
 }
 
 struct Log {
@@ -141,10 +172,14 @@ fn main() -> Result<()> {
         || args.start_angle_deg.is_some()
         || args.angle_ramp_steps.is_some()
         || args.keep.is_some()
-        || args.noise_sigma.is_some();
-    if args.resume && (args.matching_weight.is_some() || args.released_start || protocol_flags) {
+        || args.noise_sigma.is_some()
+        || args.start_keep.is_some()
+        || args.keep_ramp_steps.is_some();
+    if (args.resume || args.init_from.is_some())
+        && (args.matching_weight.is_some() || args.released_start || protocol_flags)
+    {
         bail!(
-            "--matching-weight, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
+            "--matching-weight, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume or --init-from"
         );
     }
     let dir = args.runs.join(format!("pose-{}", args.name));
@@ -155,14 +190,46 @@ fn main() -> Result<()> {
     };
     if let Some(out) = &args.export_weights {
         let tr = Trainer::resume(&ck, adam).with_context(|| format!("loading {}", ck.display()))?;
-        let md = HashMap::from([("run".to_string(), args.name.clone())]);
-        tr.save_weights(out, &md)?;
-        eprintln!("wrote {} (step {})", out.display(), tr.step_count());
+        let mut md = HashMap::from([("run".to_string(), args.name.clone())]);
+        if args.export_raw {
+            md.insert("step".into(), tr.step_count().to_string());
+            rcp_pose::weights::save_pose_weights(&tr.varmap, tr.net.config(), out, &md)?;
+        } else {
+            tr.save_weights(out, &md)?;
+        }
+        let which = if tr.ema.is_some() && !args.export_raw {
+            "EMA"
+        } else {
+            "trained"
+        };
+        eprintln!(
+            "wrote {} ({which} weights, step {})",
+            out.display(),
+            tr.step_count()
+        );
         return Ok(());
     }
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut tr = if args.resume {
-        Trainer::resume(&ck, adam).with_context(|| format!("resuming from {}", ck.display()))?
+        let tr = Trainer::resume(&ck, adam)
+            .with_context(|| format!("resuming from {}", ck.display()))?;
+        if let Some(n) = args.pairs_per_step
+            && n != tr.pairs_per_step
+        {
+            bail!(
+                "--pairs-per-step {n}: the checkpoint's run uses {} (start a new run with --init-from to change it)",
+                tr.pairs_per_step
+            );
+        }
+        tr
+    } else if let Some(from) = &args.init_from {
+        if ck.exists() {
+            bail!(
+                "{} exists: pass --resume or use another --name",
+                ck.display()
+            );
+        }
+        Trainer::resume(from, adam).with_context(|| format!("starting from {}", from.display()))?
     } else {
         if ck.exists() {
             bail!(
@@ -181,16 +248,25 @@ fn main() -> Result<()> {
         };
         let d = TrainProtocol::default();
         let max_angle_deg = args.max_angle_deg.unwrap_or(d.max_angle_deg);
+        let keep = args.keep.unwrap_or(d.keep);
         let protocol = TrainProtocol {
             max_angle_deg,
             start_angle_deg: args.start_angle_deg.unwrap_or(max_angle_deg),
             angle_ramp_steps: args.angle_ramp_steps.unwrap_or(0),
-            keep: args.keep.unwrap_or(d.keep),
+            keep,
             noise_sigma: args.noise_sigma.unwrap_or(d.noise_sigma),
+            start_keep: args.start_keep.unwrap_or(keep),
+            keep_ramp_steps: args.keep_ramp_steps.unwrap_or(0),
         };
         Trainer::new(&cfg, args.seed, adam, args.matching_weight.unwrap_or(0.3))?
             .with_protocol(protocol)?
     };
+    if let Some(n) = args.pairs_per_step {
+        tr.set_pairs_per_step(n)?;
+    }
+    if let Some(decay) = args.ema_decay {
+        tr.enable_ema(decay)?;
+    }
     let file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -216,8 +292,10 @@ fn main() -> Result<()> {
     let mut log = Log { file, bar };
     let start = tr.step_count();
     log.line(&format!(
-        "start step {start} args {args:?} matching_weight {} protocol {:?} gated_matching {} threads rayon={:?} candle={:?}",
+        "start step {start} args {args:?} matching_weight {} pairs_per_step {} ema_decay {:?} protocol {:?} gated_matching {} threads rayon={:?} candle={:?}",
         tr.matching_weight,
+        tr.pairs_per_step,
+        tr.ema.as_ref().map(|e| e.decay()),
         tr.protocol,
         tr.net.config().blocks.gated_matching,
         std::env::var("RAYON_NUM_THREADS").ok(),
@@ -237,10 +315,17 @@ fn main() -> Result<()> {
             ("step".to_string(), tr.step_count().to_string()),
         ])
     };
+    let snapshots = dir.join("snapshots");
     let checkpoint = |tr: &Trainer, log: &mut Log, a: &Args| -> Result<()> {
         tr.save_checkpoint(&ck, &meta(tr, a))?;
         if let Some(e) = &a.export {
             tr.save_weights(e, &meta(tr, a))?;
+        }
+        if a.snapshots {
+            std::fs::create_dir_all(&snapshots)
+                .with_context(|| format!("creating {}", snapshots.display()))?;
+            let p = snapshots.join(format!("step-{}.safetensors", tr.step_count()));
+            tr.save_weights(&p, &meta(tr, a))?;
         }
         log.line(&format!(
             "checkpoint step {} -> {}",
@@ -249,7 +334,20 @@ fn main() -> Result<()> {
         ));
         Ok(())
     };
+    // SIGINT / SIGTERM end the loop after the current step, so the last checkpoint below
+    // keeps every step taken
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))?;
+    }
     while tr.step_count() < args.steps {
+        if stop.load(Ordering::Relaxed) {
+            log.line(&format!(
+                "stopped by a signal at step {}: writing the checkpoint",
+                tr.step_count()
+            ));
+            break;
+        }
         if let Some(m) = args.minutes
             && t0.elapsed().as_secs_f64() > m * 60.0
         {
@@ -257,9 +355,9 @@ fn main() -> Result<()> {
         }
         let step = tr.step_count();
         let lr = args.lr * 0.5f64.powi((step / args.lr_halve_every.max(1)) as i32);
-        let pair = training_pair_with(args.seed, step, &tr.protocol);
+        let pairs = training_pairs_for_step(args.seed, step, tr.pairs_per_step, &tr.protocol);
         let ts = Instant::now();
-        match tr.step(&pair, args.iterations, lr, Some(args.clip)) {
+        match tr.step_many(&pairs, args.iterations, lr, Some(args.clip)) {
             Ok(o) => {
                 sum_loss += o.loss;
                 sum_last += o.last;
@@ -304,8 +402,9 @@ fn main() -> Result<()> {
             } else {
                 tr.net.config().inference_mode()
             };
-            let (sum, init, _) =
-                validate_with(&tr.net, val_iterations, args.val_count, 0, &full, val_mode)?;
+            let (sum, init, _) = tr.with_ema_weights(|net| {
+                validate_with(net, val_iterations, args.val_count, 0, &full, val_mode)
+            })?;
             let n = n_avg.max(1) as f64;
             writeln!(
                 curve,
@@ -344,14 +443,23 @@ fn main() -> Result<()> {
                     .collect::<Vec<_>>()
                     .join(", ")
             ));
+            if tr.ema.is_some() {
+                let (raw, _, _) =
+                    validate_with(&tr.net, val_iterations, args.val_count, 0, &full, val_mode)?;
+                log.line(&format!(
+                    "  step {s}: val of the trained weights (curve.csv has their EMA): Error(R) {:.3} deg (median {:.3}), Error(t) {:.4}",
+                    raw.error_r_deg, raw.median_error_r_deg, raw.error_t
+                ));
+            }
             if !tr.protocol.is_full_at(s) {
                 // the same validation shapes under the current training protocol
                 let now = tr.protocol.pose_config(s);
                 for (what, mode) in [("running", Mode::Eval), ("own", Mode::EvalInputStats)] {
-                    let (cur, cur_init, _) =
-                        validate_with(&tr.net, val_iterations, args.val_count, 0, &now, mode)?;
+                    let (cur, cur_init, _) = tr.with_ema_weights(|net| {
+                        validate_with(net, val_iterations, args.val_count, 0, &now, mode)
+                    })?;
                     log.line(&format!(
-                        "  step {s}: val at the training protocol ({:.1} deg, keep {}, sigma {}), {what} BN statistics: Error(R) {:.3} deg (initial {:.3}), Error(t) {:.4} (initial {:.4})",
+                        "  step {s}: val at the training protocol ({:.1} deg, keep {:.3}, sigma {}), {what} BN statistics: Error(R) {:.3} deg (initial {:.3}), Error(t) {:.4} (initial {:.4})",
                         now.max_angle_deg,
                         now.keep,
                         now.noise_sigma,
