@@ -231,13 +231,27 @@ impl RcpPoseNet {
         &self.cfg
     }
 
-    /// Poses mapping `src` onto `tgt` after 0..=iterations iterations.
+    /// Poses mapping `src` onto `tgt` after 0..=iterations iterations. Outside `Mode::Train`
+    /// the point-wise attention takes rcp-model's fused inference pass, as the flow network does.
     pub fn forward(
         &self,
         src: &[[f32; 3]],
         tgt: &[[f32; 3]],
         iterations: usize,
         mode: Mode,
+    ) -> Result<PoseOutput> {
+        self.forward_attention(src, tgt, iterations, mode, true)
+    }
+
+    /// [`Self::forward`]; `fused_attention: false` keeps the differentiable candle path of the
+    /// point-wise attention in every mode (the reference the fused pass is tested against).
+    fn forward_attention(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+        mode: Mode,
+        fused_attention: bool,
     ) -> Result<PoseOutput> {
         if iterations > MAX_ITERATIONS {
             bail!("iterations: {iterations} requested, at most {MAX_ITERATIONS}");
@@ -289,9 +303,15 @@ impl RcpPoseNet {
             let flow_lr = (&warped_lr - &l.t4)?;
             let wl = Levels::new(tensor_points(&warped)?, &sp.fps2, &sp.fps4, dt)?;
             let f_w = self.feature_extraction.forward(&wl, mode)?;
-            let (aux_flow, cost) = self
-                .pointwise_optim_layer
-                .forward(&wl, &f_w, &tp.levels, &ctx, &flow_lr)?;
+            let attention_mode = if fused_attention { mode } else { Mode::Train };
+            let (aux_flow, cost) = self.pointwise_optim_layer.forward_with_mode(
+                &wl,
+                &f_w,
+                &tp.levels,
+                &ctx,
+                &flow_lr,
+                attention_mode,
+            )?;
             let w = candle_nn::ops::sigmoid(&self.confidence.forward(&cost)?)?;
             let z = weighted_kabsch(&l.t4, &(&l.t4 + &aux_flow)?, &w)?;
             hidden = self
@@ -473,5 +493,49 @@ mod tests {
         );
         let (head, gru) = grads_with_a_switched_off_head(&PoseConfig::training_start());
         assert!(head > 0.0 && gru > 0.0, "leaky: head {head}, gru {gru}");
+    }
+
+    #[test]
+    fn fused_attention_gives_the_poses_of_the_candle_path() {
+        let pair = generate_pose_pair(ShapeSplit::Validation, 5);
+        for cfg in [PoseConfig::default(), PoseConfig::training_start()] {
+            let (net, _vm) = new_trainable(&cfg, 9, DType::F32).unwrap();
+            for mode in [Mode::Eval, Mode::EvalInputStats] {
+                let fused = net.forward(&pair.src, &pair.tgt, 3, mode).unwrap();
+                let reference = net
+                    .forward_attention(&pair.src, &pair.tgt, 3, mode, false)
+                    .unwrap();
+                let all = |o: &PoseOutput| -> Vec<f32> {
+                    o.poses
+                        .iter()
+                        .chain(&o.auxiliary)
+                        .flat_map(|p| {
+                            let v = |x: &Tensor| -> Vec<f32> {
+                                x.to_dtype(DType::F32)
+                                    .unwrap()
+                                    .flatten_all()
+                                    .unwrap()
+                                    .to_vec1()
+                                    .unwrap()
+                            };
+                            let (r, t) = (v(&p.rotation), v(&p.translation));
+                            r.into_iter().chain(t)
+                        })
+                        .collect()
+                };
+                let (a, b) = (all(&fused), all(&reference));
+                assert_eq!(a.len(), b.len());
+                let d = a
+                    .iter()
+                    .zip(&b)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f32::max);
+                assert!(d < 1e-5, "{mode:?}: max difference {d}");
+                // the iterations moved the pose, so the attention was exercised
+                let first = &a[..12];
+                let last = &a[12 * 3..12 * 4];
+                assert!(first.iter().zip(last).any(|(x, y)| (x - y).abs() > 1e-4));
+            }
+        }
     }
 }
