@@ -329,6 +329,17 @@ impl Trainer {
         }
     }
 
+    /// Sets the weight of the correspondence loss (finite, >= 0).
+    pub fn set_matching_weight(&mut self, w: f64) -> Result<(), PoseError> {
+        if !valid_matching_weight(w) {
+            return Err(PoseError::Input(format!(
+                "matching weight {w}: must be finite and >= 0"
+            )));
+        }
+        self.matching_weight = w;
+        Ok(())
+    }
+
     /// Sets how many pairs each optimiser step averages (1..=[`MAX_PAIRS_PER_STEP`]).
     pub fn set_pairs_per_step(&mut self, n: usize) -> Result<(), PoseError> {
         if !(1..=MAX_PAIRS_PER_STEP).contains(&n) {
@@ -999,6 +1010,10 @@ mod tests {
         assert_eq!(back.protocol, protocol);
         assert!(back.net.config().blocks.gated_matching);
         assert!(Trainer::new(&PoseConfig::default(), 2, AdamWConfig::default(), -1.0).is_err());
+        let mut other = Trainer::resume(&path, AdamWConfig::default()).unwrap();
+        assert!(other.set_matching_weight(f64::NAN).is_err());
+        other.set_matching_weight(0.5).unwrap();
+        assert_eq!(other.matching_weight, 0.5);
         let a = varmap_tensors(&tr.varmap);
         let b: HashMap<String, Tensor> = varmap_tensors(&back.varmap).into_iter().collect();
         for (n, t) in a {

@@ -30,9 +30,10 @@ struct Args {
     #[arg(long)]
     resume: bool,
     /// Start this new run from another run's checkpoint: weights, AdamW moments, step,
-    /// protocol, correspondence weight and EMA continue; --ema-decay and --pairs-per-step may
-    /// be set anew
-    #[arg(long, conflicts_with_all = ["resume", "released_start", "matching_weight"])]
+    /// protocol, correspondence weight and EMA continue; --ema-decay, --pairs-per-step and
+    /// --matching-weight may be set anew. From a weights-only file (no optimiser state), the
+    /// run starts at step 0 with fresh AdamW moments and the full protocol
+    #[arg(long, conflicts_with_all = ["resume", "released_start"])]
     init_from: Option<PathBuf>,
     /// Keep an exponential moving average of the weights with this decay (e.g. 0.999);
     /// validation and the exported weights use it. Stored in the checkpoint; on --resume it
@@ -175,11 +176,14 @@ fn main() -> Result<()> {
         || args.noise_sigma.is_some()
         || args.start_keep.is_some()
         || args.keep_ramp_steps.is_some();
-    if (args.resume || args.init_from.is_some())
-        && (args.matching_weight.is_some() || args.released_start || protocol_flags)
-    {
+    if args.resume && (args.matching_weight.is_some() || args.released_start || protocol_flags) {
         bail!(
-            "--matching-weight, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume or --init-from"
+            "--matching-weight, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
+        );
+    }
+    if args.init_from.is_some() && protocol_flags {
+        bail!(
+            "the protocol flags cannot be combined with --init-from: the run continues the protocol of the file it starts from"
         );
     }
     let dir = args.runs.join(format!("pose-{}", args.name));
@@ -229,7 +233,12 @@ fn main() -> Result<()> {
                 ck.display()
             );
         }
-        Trainer::resume(from, adam).with_context(|| format!("starting from {}", from.display()))?
+        let mut tr = Trainer::resume(from, adam)
+            .with_context(|| format!("starting from {}", from.display()))?;
+        if let Some(w) = args.matching_weight {
+            tr.set_matching_weight(w)?;
+        }
+        tr
     } else {
         if ck.exists() {
             bail!(
