@@ -70,4 +70,15 @@ fn sigterm_writes_a_checkpoint_and_exits_cleanly() {
     let back = rcp_pose::train::Trainer::resume(&ck, Default::default()).unwrap();
     assert!(back.step_count() >= 10, "step {}", back.step_count());
     assert_eq!(back.ema.map(|e| e.decay()), Some(0.9));
+    // resuming with another data seed than the checkpoint's is refused before any step
+    let other = Command::new(env!("CARGO_BIN_EXE_rcp-train-pose"))
+        .args([
+            "--name", "sig", "--resume", "--seed", "5", "--steps", "1", "--runs",
+        ])
+        .arg(runs.path())
+        .output()
+        .unwrap();
+    assert!(!other.status.success());
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(err.contains("seed 1"), "{err}");
 }

@@ -67,9 +67,10 @@ struct Args {
     /// Clip the global gradient norm at this value
     #[arg(long, default_value_t = 10.0)]
     clip: f64,
-    /// Seed of the initial weights and of the training pairs
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
+    /// Seed of the initial weights and of the training pairs [default: 1; with --resume, the
+    /// checkpoint's, and another value is an error, since it would change the data stream]
+    #[arg(long)]
+    seed: Option<u64>,
     /// Minutes between checkpoints
     #[arg(long, default_value_t = 5.0)]
     checkpoint_minutes: f64,
@@ -188,6 +189,17 @@ fn main() -> Result<()> {
     }
     let dir = args.runs.join(format!("pose-{}", args.name));
     let ck = dir.join("checkpoint.safetensors");
+    let seed = if args.resume {
+        let stored = checkpoint_seed(&ck)?;
+        match (args.seed, stored) {
+            (Some(given), Some(s)) if given != s => bail!(
+                "--seed {given}: the checkpoint's run draws its pairs with seed {s}; resuming with another seed would change its data stream"
+            ),
+            (given, stored) => given.or(stored).unwrap_or(1),
+        }
+    } else {
+        args.seed.unwrap_or(1)
+    };
     let adam = AdamWConfig {
         weight_decay: args.weight_decay,
         ..AdamWConfig::default()
@@ -267,7 +279,7 @@ fn main() -> Result<()> {
             start_keep: args.start_keep.unwrap_or(keep),
             keep_ramp_steps: args.keep_ramp_steps.unwrap_or(0),
         };
-        Trainer::new(&cfg, args.seed, adam, args.matching_weight.unwrap_or(0.3))?
+        Trainer::new(&cfg, seed, adam, args.matching_weight.unwrap_or(0.3))?
             .with_protocol(protocol)?
     };
     if let Some(n) = args.pairs_per_step {
@@ -301,7 +313,7 @@ fn main() -> Result<()> {
     let mut log = Log { file, bar };
     let start = tr.step_count();
     log.line(&format!(
-        "start step {start} args {args:?} matching_weight {} pairs_per_step {} ema_decay {:?} protocol {:?} gated_matching {} threads rayon={:?} candle={:?}",
+        "start step {start} args {args:?} seed {seed} matching_weight {} pairs_per_step {} ema_decay {:?} protocol {:?} gated_matching {} threads rayon={:?} candle={:?}",
         tr.matching_weight,
         tr.pairs_per_step,
         tr.ema.as_ref().map(|e| e.decay()),
@@ -319,7 +331,7 @@ fn main() -> Result<()> {
     let meta = |tr: &Trainer, a: &Args| {
         HashMap::from([
             ("iterations".to_string(), a.iterations.to_string()),
-            ("seed".to_string(), a.seed.to_string()),
+            ("seed".to_string(), seed.to_string()),
             ("run".to_string(), a.name.clone()),
             ("step".to_string(), tr.step_count().to_string()),
         ])
@@ -364,7 +376,7 @@ fn main() -> Result<()> {
         }
         let step = tr.step_count();
         let lr = args.lr * 0.5f64.powi((step / args.lr_halve_every.max(1)) as i32);
-        let pairs = training_pairs_for_step(args.seed, step, tr.pairs_per_step, &tr.protocol);
+        let pairs = training_pairs_for_step(seed, step, tr.pairs_per_step, &tr.protocol);
         let ts = Instant::now();
         match tr.step_many(&pairs, args.iterations, lr, Some(args.clip)) {
             Ok(o) => {
@@ -492,4 +504,17 @@ fn main() -> Result<()> {
     log.bar.finish();
     log.line(&format!("done at step {}", tr.step_count()));
     Ok(())
+}
+
+/// The `seed` in a checkpoint's metadata (absent in none written by this tool, but tolerated).
+fn checkpoint_seed(path: &std::path::Path) -> Result<Option<u64>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .with_context(|| format!("reading the metadata of {}", path.display()))?;
+    match meta.metadata().as_ref().and_then(|m| m.get("seed")) {
+        None => Ok(None),
+        Some(v) => Ok(Some(v.parse().with_context(|| {
+            format!("{}: seed `{v}` is not a number", path.display())
+        })?)),
+    }
 }
