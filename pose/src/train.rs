@@ -94,20 +94,23 @@ impl TrainProtocol {
 
     /// Rotation limit (degrees about each axis) of the pair of optimiser step `step`.
     pub fn angle_at(&self, step: u64) -> f64 {
-        if step >= self.angle_ramp_steps {
-            return self.max_angle_deg;
-        }
-        let f = step as f64 / self.angle_ramp_steps as f64;
-        self.start_angle_deg + (self.max_angle_deg - self.start_angle_deg) * f
+        linear_ramp(
+            self.start_angle_deg,
+            self.max_angle_deg,
+            step,
+            self.angle_ramp_steps,
+        )
     }
 
     /// Share of each cloud kept at step `step` (the crop ramp).
     pub fn keep_at(&self, step: u64) -> f32 {
-        if step >= self.keep_ramp_steps {
-            return self.keep;
-        }
-        let f = (step as f64 / self.keep_ramp_steps as f64) as f32;
-        self.start_keep + (self.keep - self.start_keep) * f
+        // f32 -> f64 -> f32 is exact, so past the ramp this is `keep` itself
+        linear_ramp(
+            f64::from(self.start_keep),
+            f64::from(self.keep),
+            step,
+            self.keep_ramp_steps,
+        ) as f32
     }
 
     /// The generator's settings for step `step` (everything else as the evaluation protocol).
@@ -163,6 +166,14 @@ impl TrainProtocol {
         })?;
         Ok(p)
     }
+}
+
+/// `start` at step 0, linearly to `end` at step `steps`, `end` from then on.
+fn linear_ramp(start: f64, end: f64, step: u64, steps: u64) -> f64 {
+    if step >= steps {
+        return end;
+    }
+    start + (end - start) * (step as f64 / steps as f64)
 }
 
 /// Exponential moving average of every network variable (batch-norm running estimates

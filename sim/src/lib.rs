@@ -71,6 +71,9 @@ pub struct SimConfig {
     pub library: Option<Arc<MeshLibrary>>,
 }
 
+/// Largest motion scale the tools accept (`rcp-train --motion-scale`, `rcp-eval --motion-scale`).
+pub const MAX_MOTION_SCALE: f32 = 10.0;
+
 impl SimConfig {
     /// Flow scenes of both kinds with their motions `factor` times as large (see
     /// `ThingsConfig::with_motion_scale`, `LidarConfig::with_motion_scale`); pose pairs unchanged.

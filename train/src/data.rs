@@ -113,9 +113,10 @@ impl DataSource {
                     )));
                 }
                 let (lo, hi) = *motion_scale;
-                if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi && hi <= 10.0) {
+                if !(lo.is_finite() && lo > 0.0 && lo <= hi && hi <= rcp_sim::MAX_MOTION_SCALE) {
                     return Err(TrainError::Config(format!(
-                        "motion scale {lo}..{hi}: give 0 < low <= high <= 10"
+                        "motion scale {lo}..{hi}: give 0 < low <= high <= {}",
+                        rcp_sim::MAX_MOTION_SCALE
                     )));
                 }
                 let library = match meshes {
@@ -159,20 +160,13 @@ impl DataSource {
                 } else {
                     SimKind::Things
                 };
-                let sample = if lo < hi {
-                    let factor = rng.random_range(*lo..=*hi);
-                    let scaled = sim.as_ref().clone().with_motion_scale(factor);
-                    rcp_sim::generate_flow_detail(kind.scene_kind(), seed, &scaled).sample
+                let factor = if lo < hi {
+                    rng.random_range(*lo..=*hi)
                 } else {
-                    let scaled;
-                    let cfg = if *lo == 1.0 {
-                        sim.as_ref()
-                    } else {
-                        scaled = sim.as_ref().clone().with_motion_scale(*lo);
-                        &scaled
-                    };
-                    rcp_sim::generate_flow_detail(kind.scene_kind(), seed, cfg).sample
+                    *lo
                 };
+                let cfg = sim.as_ref().clone().with_motion_scale(factor);
+                let sample = rcp_sim::generate_flow_detail(kind.scene_kind(), seed, &cfg).sample;
                 Ok((sample, Some(kind)))
             }
             Self::Folder { dirs } => {

@@ -166,10 +166,11 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
             EvalSource::Folders { dirs, seed: a.seed }
         }
         (None, Some(kind)) => {
-            if !(a.motion_scale.is_finite() && a.motion_scale > 0.0 && a.motion_scale <= 10.0) {
+            if !(a.motion_scale > 0.0 && a.motion_scale <= rcp_sim::MAX_MOTION_SCALE) {
                 bail!(
-                    "--motion-scale {}: give a factor in (0, 10]",
-                    a.motion_scale
+                    "--motion-scale {}: give a factor in (0, {}]",
+                    a.motion_scale,
+                    rcp_sim::MAX_MOTION_SCALE
                 );
             }
             EvalSource::Sim {
@@ -246,16 +247,15 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
     let summary = summarize(&results, &opts);
     let title = match &a.data {
         Some(root) => format!("{}", root.display()),
-        None if a.motion_scale != 1.0 => format!(
-            "simulated {} split, seed {}, motions x{}",
+        None => format!(
+            "simulated {} split, seed {}{}",
             a.sim.map(|k| k.name()).unwrap_or("?"),
             a.seed,
-            a.motion_scale
-        ),
-        None => format!(
-            "simulated {} split, seed {}",
-            a.sim.map(|k| k.name()).unwrap_or("?"),
-            a.seed
+            if a.motion_scale == 1.0 {
+                String::new()
+            } else {
+                format!(", motions x{}", a.motion_scale)
+            }
         ),
     };
     println!("{}", table(&title, &summary));
