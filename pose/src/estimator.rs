@@ -74,6 +74,29 @@ impl RcpPoseEstimator {
             .map_err(PoseError::Candle)
     }
 
+    /// [`Self::poses`] with every iteration's Kabsch confidences replaced by the true overlap
+    /// ([`crate::overlap::overlap_labels`] under `truth`): the ceiling that better confidences
+    /// could reach with these weights. A diagnostic for evaluation, never for serving.
+    pub fn poses_with_true_overlap(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+        truth: &RigidTransform,
+    ) -> Result<Vec<RigidTransform>, PoseError> {
+        let labels = |points: &[[f32; 3]]| {
+            crate::overlap::overlap_labels(points, truth, tgt, crate::overlap::OVERLAP_RADIUS)
+        };
+        let out = self
+            .net
+            .forward_with_confidences(src, tgt, iterations, self.mode, &labels)
+            .map_err(|e| PoseError::Input(e.to_string()))?;
+        out.poses
+            .iter()
+            .map(|p| p.to_rigid().map_err(PoseError::Candle))
+            .collect()
+    }
+
     /// Poses after every iteration 0..=iterations (for ablation tables).
     pub fn poses(
         &self,

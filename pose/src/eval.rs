@@ -84,6 +84,8 @@ pub struct PairResult {
 pub struct EvalReport {
     pub weights: String,
     pub iterations: usize,
+    /// the model ran with the true overlap as its Kabsch confidences (`--oracle-confidence`)
+    pub oracle_confidence: bool,
     pub model: Summary,
     pub icp: Summary,
     pub mean_model_ms: f64,
@@ -117,22 +119,33 @@ pub fn evaluate(
         pairs,
         iterations,
         pictures,
-        false,
+        EvalOptions::default(),
         progress,
     )
 }
 
-/// [`evaluate`], and with `refine_icp` also ICP started from the model's pose (default ICP
-/// parameters otherwise), reported as its own row.
+/// What an evaluation adds to the model and ICP rows.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EvalOptions {
+    /// also ICP started from the model's pose (default ICP parameters otherwise), reported as
+    /// its own row
+    pub refine_icp: bool,
+    /// the model's Kabsch confidences replaced by the true overlap (a diagnostic ceiling; the
+    /// report says so)
+    pub oracle_confidence: bool,
+}
+
+/// [`evaluate`] with [`EvalOptions`].
 pub fn evaluate_with(
     est: &RcpPoseEstimator,
     weights_name: &str,
     pairs: &[(String, PosePair)],
     iterations: usize,
     pictures: Option<&Path>,
-    refine_icp: bool,
+    opts: EvalOptions,
     mut progress: impl FnMut(usize),
 ) -> Result<EvalReport, PoseError> {
+    let refine_icp = opts.refine_icp;
     if let Some(dir) = pictures {
         std::fs::create_dir_all(dir).map_err(|source| PoseError::Io {
             path: dir.to_path_buf(),
@@ -144,9 +157,12 @@ pub fn evaluate_with(
     for (i, (name, pair)) in pairs.iter().enumerate() {
         let truth = transform_of(pair)?;
         let t = Instant::now();
-        let all = est
-            .poses(&pair.src, &pair.tgt, iterations)
-            .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
+        let all = if opts.oracle_confidence {
+            est.poses_with_true_overlap(&pair.src, &pair.tgt, iterations, &truth)
+        } else {
+            est.poses(&pair.src, &pair.tgt, iterations)
+        }
+        .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
         let model_ms = t.elapsed().as_secs_f64() * 1e3;
         let pred = *all.last().expect("at least the initial pose");
         for (k, p) in all.iter().enumerate() {
@@ -188,6 +204,7 @@ pub fn evaluate_with(
     Ok(EvalReport {
         weights: weights_name.to_string(),
         iterations,
+        oracle_confidence: opts.oracle_confidence,
         model: summarise(&results.iter().map(|r| r.model).collect::<Vec<_>>()),
         icp: summarise(&results.iter().map(|r| r.icp).collect::<Vec<_>>()),
         mean_model_ms: results.iter().map(|r| r.model_ms).sum::<f64>() / n,
@@ -216,8 +233,15 @@ pub fn format_table(r: &EvalReport) -> String {
         )
     };
     let mut out = format!(
-        "{} pairs, model {} with {} iterations\n\n",
-        r.model.pairs, r.weights, r.iterations
+        "{} pairs, model {} with {} iterations{}\n\n",
+        r.model.pairs,
+        r.weights,
+        r.iterations,
+        if r.oracle_confidence {
+            " (diagnostic: Kabsch confidences = the true overlap)"
+        } else {
+            ""
+        }
     );
     out += "| method | MAE(R) deg | MAE(t) | Error(R) deg | Error(t) | median Error(R) | median Error(t) | ms/pair |\n";
     out += "|---|---|---|---|---|---|---|---|\n";
@@ -275,6 +299,10 @@ pub struct EvalPoseArgs {
     /// Also run ICP started from the model's pose and report it as an extra row
     #[arg(long)]
     pub refine_icp: bool,
+    /// Diagnostic: replace the model's Kabsch confidences by the true overlap of each source
+    /// point (needs the pairs' transforms); measures what better confidences would give
+    #[arg(long)]
+    pub oracle_confidence: bool,
     /// Batch norms use each cloud's own statistics instead of the running estimates (weights
     /// whose metadata says `inference_input_stats = true` do so without this flag)
     #[arg(long)]
@@ -335,7 +363,10 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
         &pairs,
         args.iterations,
         args.pictures.as_deref(),
-        args.refine_icp,
+        EvalOptions {
+            refine_icp: args.refine_icp,
+            oracle_confidence: args.oracle_confidence,
+        },
         |i| bar.set_position(i as u64),
     )?;
     bar.finish_and_clear();
@@ -380,7 +411,19 @@ mod tests {
         assert_eq!(r.per_iteration[1], r.model);
         assert!(r.refined.is_none() && !table.contains("RCP pose + ICP"));
         // --refine-icp: an extra row, each pair's entry is ICP run from the model's pose
-        let rr = evaluate_with(&est, "seeded", &back, 1, None, true, |_| {}).unwrap();
+        let rr = evaluate_with(
+            &est,
+            "seeded",
+            &back,
+            1,
+            None,
+            EvalOptions {
+                refine_icp: true,
+                oracle_confidence: false,
+            },
+            |_| {},
+        )
+        .unwrap();
         assert!(format_table(&rr).contains("RCP pose + ICP"));
         for (p, (_, pair)) in rr.pairs.iter().zip(&back) {
             let start = rcp_geom::RigidTransform::from_matrix(
@@ -392,6 +435,30 @@ mod tests {
             assert_eq!(p.refined, Some(pair_errors(&want, &truth)));
         }
         assert_eq!(rr.refined.unwrap().pairs, 2);
+        // --oracle-confidence: said in the report and the title; the poses are those of the
+        // estimator's true-overlap path
+        let ro = evaluate_with(
+            &est,
+            "seeded",
+            &back,
+            1,
+            None,
+            EvalOptions {
+                refine_icp: false,
+                oracle_confidence: true,
+            },
+            |_| {},
+        )
+        .unwrap();
+        assert!(ro.oracle_confidence && !r.oracle_confidence);
+        assert!(format_table(&ro).contains("the true overlap"));
+        for (p, (_, pair)) in ro.pairs.iter().zip(&back) {
+            let truth = transform_of(pair).unwrap();
+            let want = est
+                .poses_with_true_overlap(&pair.src, &pair.tgt, 1, &truth)
+                .unwrap();
+            assert_eq!(p.model_pose, matrix_rows(want.last().unwrap()));
+        }
         // an empty folder is a clear error
         let empty = tempfile::tempdir().unwrap();
         assert!(load_pairs(&PairSource::Folders(empty.path().to_path_buf())).is_err());

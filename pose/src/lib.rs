@@ -14,6 +14,7 @@ pub mod kabsch;
 pub mod metrics;
 pub mod net;
 pub mod optim;
+pub mod overlap;
 pub mod pictures;
 pub mod train;
 pub mod weights;

@@ -117,7 +117,15 @@ pub struct PoseOutput {
     pub matched: FlowAtPoints,
     /// the initial flow at the internal level, whose Kabsch fit is the initial pose
     pub initial_flow: FlowAtPoints,
+    /// per iteration, the logits `[n, 1]` of the Kabsch confidences at the internal level's
+    /// source points (`initial_flow.points`; sigmoid = the weights)
+    pub confidence_logits: Vec<Tensor>,
 }
+
+/// Replaces the network's Kabsch confidences: given the internal level's source points, their
+/// weights (one per point). A diagnostic: with the true overlap it measures how far better
+/// confidences could take the network ([`crate::overlap`]).
+pub type ConfidenceOverride<'a> = &'a dyn Fn(&[[f32; 3]]) -> Vec<f32>;
 
 #[derive(Clone, Debug)]
 pub struct RcpPoseNet {
@@ -240,7 +248,20 @@ impl RcpPoseNet {
         iterations: usize,
         mode: Mode,
     ) -> Result<PoseOutput> {
-        self.forward_attention(src, tgt, iterations, mode, true)
+        self.forward_attention(src, tgt, iterations, mode, true, None)
+    }
+
+    /// [`Self::forward`] with the Kabsch confidences of every iteration taken from
+    /// `confidences` instead of the network (its logits are still reported).
+    pub fn forward_with_confidences(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+        mode: Mode,
+        confidences: ConfidenceOverride,
+    ) -> Result<PoseOutput> {
+        self.forward_attention(src, tgt, iterations, mode, true, Some(confidences))
     }
 
     /// [`Self::forward`]; `fused_attention: false` keeps the differentiable candle path of the
@@ -252,6 +273,7 @@ impl RcpPoseNet {
         iterations: usize,
         mode: Mode,
         fused_attention: bool,
+        confidences: Option<ConfidenceOverride>,
     ) -> Result<PoseOutput> {
         if iterations > MAX_ITERATIONS {
             bail!("iterations: {iterations} requested, at most {MAX_ITERATIONS}");
@@ -284,14 +306,26 @@ impl RcpPoseNet {
             weighted_kabsch_with_prior(&l.t4, &(&l.t4 + &flow_lr)?, &uniform, Some(&prior))?;
         let mut poses = vec![initial];
         let mut auxiliary = Vec::new();
+        let mut confidence_logits = Vec::new();
         if iterations == 0 {
             return Ok(PoseOutput {
                 poses,
                 auxiliary,
                 matched,
                 initial_flow,
+                confidence_logits,
             });
         }
+        let given_weights = match confidences {
+            Some(f) => {
+                let w = f(&l.p4);
+                if w.len() != n4 {
+                    bail!("confidence override: {} weights for {n4} points", w.len());
+                }
+                Some(Tensor::from_vec(w, (n4, 1), &Device::Cpu)?.to_dtype(dt)?)
+            }
+            None => None,
+        };
         let mut hidden = self.gru.hidden_init(&l.t4, &f_src, &sx, mode)?;
         let ctx = self
             .pointwise_optim_layer
@@ -312,7 +346,12 @@ impl RcpPoseNet {
                 &flow_lr,
                 attention_mode,
             )?;
-            let w = candle_nn::ops::sigmoid(&self.confidence.forward(&cost)?)?;
+            let logits = self.confidence.forward(&cost)?;
+            let w = match &given_weights {
+                Some(w) => w.clone(),
+                None => candle_nn::ops::sigmoid(&logits)?,
+            };
+            confidence_logits.push(logits);
             let z = weighted_kabsch(&l.t4, &(&l.t4 + &aux_flow)?, &w)?;
             hidden = self
                 .gru
@@ -343,6 +382,7 @@ impl RcpPoseNet {
             auxiliary,
             matched,
             initial_flow,
+            confidence_logits,
         })
     }
 
@@ -496,6 +536,50 @@ mod tests {
     }
 
     #[test]
+    fn given_confidences_replace_the_networks_and_logits_are_reported() {
+        let pair = generate_pose_pair(ShapeSplit::Validation, 6);
+        let (net, _vm) = new_trainable(&PoseConfig::training_start(), 3, DType::F32).unwrap();
+        let mode = Mode::EvalInputStats;
+        let own = net.forward(&pair.src, &pair.tgt, 2, mode).unwrap();
+        let n4 = own.initial_flow.points.dim(0).unwrap();
+        assert_eq!(own.confidence_logits.len(), 2);
+        assert!(own.confidence_logits.iter().all(|x| x.dims() == [n4, 1]));
+        let pose = |o: &PoseOutput| -> Vec<f32> {
+            o.poses[2]
+                .translation
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        // trust only the points with x > 0: the fit changes
+        let half = |p: &[[f32; 3]]| -> Vec<f32> {
+            p.iter()
+                .map(|q| if q[0] > 0.0 { 1.0 } else { 0.0 })
+                .collect()
+        };
+        let given = net
+            .forward_with_confidences(&pair.src, &pair.tgt, 2, mode, &half)
+            .unwrap();
+        assert_eq!(given.confidence_logits.len(), 2);
+        let (a, b) = (pose(&own), pose(&given));
+        assert!(
+            a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-4),
+            "{a:?} {b:?}"
+        );
+        // the initial pose does not use the confidences
+        assert_eq!(
+            own.poses[0].translation.to_vec2::<f32>().unwrap(),
+            given.poses[0].translation.to_vec2::<f32>().unwrap()
+        );
+        let short = |p: &[[f32; 3]]| vec![1.0; p.len() - 1];
+        assert!(
+            net.forward_with_confidences(&pair.src, &pair.tgt, 1, mode, &short)
+                .is_err()
+        );
+    }
+
+    #[test]
     fn fused_attention_gives_the_poses_of_the_candle_path() {
         let pair = generate_pose_pair(ShapeSplit::Validation, 5);
         for cfg in [PoseConfig::default(), PoseConfig::training_start()] {
@@ -503,7 +587,7 @@ mod tests {
             for mode in [Mode::Eval, Mode::EvalInputStats] {
                 let fused = net.forward(&pair.src, &pair.tgt, 3, mode).unwrap();
                 let reference = net
-                    .forward_attention(&pair.src, &pair.tgt, 3, mode, false)
+                    .forward_attention(&pair.src, &pair.tgt, 3, mode, false, None)
                     .unwrap();
                 let all = |o: &PoseOutput| -> Vec<f32> {
                     o.poses

@@ -4,6 +4,7 @@
 use crate::metrics::{PairErrors, Summary, pair_errors, summarise};
 use crate::net::{PoseConfig, RcpPoseNet, flow_loss, pose_losses, truth_tensors};
 use crate::optim::{AdamW, AdamWConfig, MOMENT_PREFIX};
+use crate::overlap::{OVERLAP_RADIUS, bce_with_logits, overlap_labels};
 use crate::weights::{
     PoseError, load_trainable, new_trainable, read_file, read_pose_weights, save_pose_weights,
     save_tensors, varmap_tensors,
@@ -14,6 +15,7 @@ use rcp_geom::RigidTransform;
 use rcp_geom::nalgebra::Matrix4;
 use rcp_io::PosePair;
 use rcp_model::Mode;
+use rcp_model::blocks::tensor_points;
 use rcp_sim::{ShapeSplit, SimConfig, generate_pose_detail};
 use std::collections::HashMap;
 use std::path::Path;
@@ -255,6 +257,11 @@ pub struct Trainer {
     /// plus that of the initial flow at the internal level) added to the pose losses. Stored in
     /// the checkpoint's metadata (`matching_weight`; absent = 0, the runs before it existed).
     pub matching_weight: f64,
+    /// Weight of the overlap loss: binary cross-entropy of every iteration's Kabsch
+    /// confidences against which source points the true motion brings onto the target
+    /// ([`crate::overlap`]), added to the pose losses. Stored in the checkpoint's metadata
+    /// (`overlap_weight`; absent = 0, the runs before session 6).
+    pub overlap_weight: f64,
     /// How the training pairs are drawn; see [`TrainProtocol`] (set with
     /// [`Trainer::with_protocol`], restored by [`Trainer::resume`]).
     pub protocol: TrainProtocol,
@@ -267,6 +274,9 @@ pub struct Trainer {
 
 /// Metadata key of [`Trainer::matching_weight`] in checkpoints.
 pub const MATCHING_WEIGHT_KEY: &str = "matching_weight";
+
+/// Metadata key of [`Trainer::overlap_weight`] in checkpoints.
+pub const OVERLAP_WEIGHT_KEY: &str = "overlap_weight";
 
 fn valid_matching_weight(w: f64) -> bool {
     w.is_finite() && w >= 0.0
@@ -282,6 +292,8 @@ pub struct StepOutcome {
     pub grad_norm: f64,
     /// the correspondence loss (unweighted; 0 when its weight is 0)
     pub matching: f64,
+    /// the overlap loss, mean over the iterations (unweighted; 0 when its weight is 0)
+    pub overlap: f64,
     /// loss of the initial pose alone
     pub initial: f64,
     /// what the identity pose would score (the mean distance the true pose moves the source)
@@ -318,6 +330,7 @@ impl Trainer {
             varmap,
             opt,
             matching_weight,
+            overlap_weight: 0.0,
             protocol: TrainProtocol::default(),
             ema: None,
             pairs_per_step: 1,
@@ -348,6 +361,17 @@ impl Trainer {
             )));
         }
         self.matching_weight = w;
+        Ok(())
+    }
+
+    /// Sets the weight of the overlap loss (finite, >= 0).
+    pub fn set_overlap_weight(&mut self, w: f64) -> Result<(), PoseError> {
+        if !valid_matching_weight(w) {
+            return Err(PoseError::Input(format!(
+                "overlap weight {w}: must be finite and >= 0"
+            )));
+        }
+        self.overlap_weight = w;
         Ok(())
     }
 
@@ -443,23 +467,26 @@ impl Trainer {
             }
         };
         let pairs_per_step: usize = crate::weights::parse(&w.metadata, PAIRS_PER_STEP_KEY, 1)?;
-        let matching_weight = match w.metadata.get(MATCHING_WEIGHT_KEY) {
-            None => 0.0,
+        let loss_weight = |key: &str| match w.metadata.get(key) {
+            None => Ok(0.0),
             Some(v) => v
                 .parse::<f64>()
                 .ok()
                 .filter(|x| valid_matching_weight(*x))
                 .ok_or_else(|| PoseError::Metadata {
-                    key: MATCHING_WEIGHT_KEY.into(),
+                    key: key.into(),
                     problem: format!("`{v}` is not a finite number >= 0"),
-                })?,
+                }),
         };
+        let matching_weight = loss_weight(MATCHING_WEIGHT_KEY)?;
+        let overlap_weight = loss_weight(OVERLAP_WEIGHT_KEY)?;
         let protocol = TrainProtocol::from_metadata(&w.metadata)?;
         let mut tr = Self {
             net,
             varmap,
             opt,
             matching_weight,
+            overlap_weight,
             protocol,
             ema,
             pairs_per_step: 1,
@@ -504,6 +531,7 @@ impl Trainer {
         md.insert(PAIRS_PER_STEP_KEY.into(), self.pairs_per_step.to_string());
         md.insert("step".into(), self.step_count().to_string());
         md.insert(MATCHING_WEIGHT_KEY.into(), self.matching_weight.to_string());
+        md.insert(OVERLAP_WEIGHT_KEY.into(), self.overlap_weight.to_string());
         md.extend(self.protocol.to_metadata());
         save_tensors(t, self.net.config(), path, &md)
     }
@@ -564,6 +592,7 @@ impl Trainer {
             last: 0.0,
             grad_norm: 0.0,
             matching: 0.0,
+            overlap: 0.0,
             initial: 0.0,
             identity: 0.0,
             block_grad_norms: Vec::new(),
@@ -579,6 +608,7 @@ impl Trainer {
             mean.loss += o.loss * share;
             mean.last += o.last * share;
             mean.matching += o.matching * share;
+            mean.overlap += o.overlap * share;
             mean.initial += o.initial * share;
             mean.identity += o.identity * share;
         }
@@ -613,6 +643,19 @@ impl Trainer {
             matching_loss = matching.to_scalar::<f32>()? as f64;
             total = (total + matching.affine(self.matching_weight, 0.0)?)?;
         }
+        let mut overlap_loss = 0.0;
+        if self.overlap_weight > 0.0 && !out.confidence_logits.is_empty() {
+            let points = tensor_points(&out.initial_flow.points)?;
+            let labels = overlap_labels(&points, &transform_of(pair)?, &pair.tgt, OVERLAP_RADIUS);
+            let per_iteration = out
+                .confidence_logits
+                .iter()
+                .map(|x| bce_with_logits(x, &labels))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let sum = Tensor::stack(&per_iteration, 0)?.sum_all()?;
+            overlap_loss = sum.to_scalar::<f32>()? as f64 / per_iteration.len() as f64;
+            total = (total + sum.affine(self.overlap_weight, 0.0)?)?;
+        }
         let loss = total.to_scalar::<f32>()? as f64;
         if !loss.is_finite() {
             return Err(PoseError::Input(format!("non-finite loss {loss}")));
@@ -628,6 +671,7 @@ impl Trainer {
                 last,
                 grad_norm: 0.0,
                 matching: matching_loss,
+                overlap: overlap_loss,
                 initial,
                 identity,
                 block_grad_norms: Vec::new(),
@@ -1018,6 +1062,7 @@ mod tests {
         let back = Trainer::resume(&path, AdamWConfig::default()).unwrap();
         assert_eq!(back.step_count(), 1);
         assert_eq!(back.matching_weight, 0.3);
+        assert_eq!(back.overlap_weight, 0.0);
         assert_eq!(back.protocol, protocol);
         assert!(back.net.config().blocks.gated_matching);
         assert!(Trainer::new(&PoseConfig::default(), 2, AdamWConfig::default(), -1.0).is_err());
@@ -1118,6 +1163,35 @@ mod tests {
             0.3,
         )
         .unwrap()
+    }
+
+    #[test]
+    fn overlap_loss_teaches_the_confidences_and_is_kept_in_the_checkpoint() {
+        let pair = tiny_pair();
+        let mut tr = start_trainer();
+        assert_eq!(tr.step(&pair, 1, 1e-3, None).unwrap().overlap, 0.0);
+        assert!(tr.set_overlap_weight(f64::NAN).is_err());
+        assert!(tr.set_overlap_weight(-0.1).is_err());
+        tr.set_overlap_weight(1.0).unwrap();
+        let first = tr.step(&pair, 1, 3e-3, Some(10.0)).unwrap();
+        assert!(first.overlap > 0.0 && first.overlap.is_finite());
+        // 0 iterations: no confidences, no overlap term
+        assert_eq!(tr.step(&pair, 0, 0.0, None).unwrap().overlap, 0.0);
+        let mut last = first.clone();
+        for _ in 0..10 {
+            last = tr.step(&pair, 1, 3e-3, Some(10.0)).unwrap();
+        }
+        assert!(
+            last.overlap < 0.8 * first.overlap,
+            "overlap loss {} -> {}",
+            first.overlap,
+            last.overlap
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ck.safetensors");
+        tr.save_checkpoint(&path, &HashMap::new()).unwrap();
+        let back = Trainer::resume(&path, AdamWConfig::default()).unwrap();
+        assert_eq!(back.overlap_weight, 1.0);
     }
 
     #[test]

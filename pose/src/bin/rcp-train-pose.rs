@@ -91,6 +91,12 @@ struct Args {
     /// added to the pose losses [default: 0.3]. Stored in the checkpoint.
     #[arg(long)]
     matching_weight: Option<f64>,
+    /// New runs and --init-from: weight of the overlap loss (binary cross-entropy of each
+    /// iteration's Kabsch confidences against which source points the true motion brings
+    /// within 0.05 of the target) added to the pose losses [default: 0]. Stored in the
+    /// checkpoint.
+    #[arg(long)]
+    overlap_weight: Option<f64>,
     /// New runs: start as the first runs did (released code's seeded initialisation, no
     /// matching gate) instead of the training start (gated matching, flow heads' last layers at
     /// zero, matching temperature 0.1)
@@ -177,9 +183,14 @@ fn main() -> Result<()> {
         || args.noise_sigma.is_some()
         || args.start_keep.is_some()
         || args.keep_ramp_steps.is_some();
-    if args.resume && (args.matching_weight.is_some() || args.released_start || protocol_flags) {
+    if args.resume
+        && (args.matching_weight.is_some()
+            || args.overlap_weight.is_some()
+            || args.released_start
+            || protocol_flags)
+    {
         bail!(
-            "--matching-weight, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
+            "--matching-weight, --overlap-weight, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
         );
     }
     if args.init_from.is_some() && protocol_flags {
@@ -282,6 +293,9 @@ fn main() -> Result<()> {
         Trainer::new(&cfg, seed, adam, args.matching_weight.unwrap_or(0.3))?
             .with_protocol(protocol)?
     };
+    if let Some(w) = args.overlap_weight {
+        tr.set_overlap_weight(w)?;
+    }
     if let Some(n) = args.pairs_per_step {
         tr.set_pairs_per_step(n)?;
     }
@@ -313,8 +327,9 @@ fn main() -> Result<()> {
     let mut log = Log { file, bar };
     let start = tr.step_count();
     log.line(&format!(
-        "start step {start} args {args:?} seed {seed} matching_weight {} pairs_per_step {} ema_decay {:?} protocol {:?} gated_matching {} threads rayon={:?} candle={:?}",
+        "start step {start} args {args:?} seed {seed} matching_weight {} overlap_weight {} pairs_per_step {} ema_decay {:?} protocol {:?} gated_matching {} threads rayon={:?} candle={:?}",
         tr.matching_weight,
+        tr.overlap_weight,
         tr.pairs_per_step,
         tr.ema.as_ref().map(|e| e.decay()),
         tr.protocol,
@@ -393,11 +408,12 @@ fn main() -> Result<()> {
                 if (step + 1) % 10 == 0 {
                     let _ = writeln!(
                         log.file,
-                        "step {} loss {:.5} last {:.5} matching {:.5} initial {:.5} identity {:.5} angle {:.1} grad_norm {:.3} lr {lr:.2e} step_s {:.2}",
+                        "step {} loss {:.5} last {:.5} matching {:.5} overlap {:.5} initial {:.5} identity {:.5} angle {:.1} grad_norm {:.3} lr {lr:.2e} step_s {:.2}",
                         step + 1,
                         o.loss,
                         o.last,
                         o.matching,
+                        o.overlap,
                         o.initial,
                         o.identity,
                         tr.protocol.angle_at(step),
