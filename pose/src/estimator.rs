@@ -55,6 +55,18 @@ impl RcpPoseEstimator {
         self.mode
     }
 
+    /// Overrides the weights' [`PoseConfig::distance_kernel`] (0 = off).
+    pub fn set_distance_kernel(&mut self, c: f32) -> Result<(), PoseError> {
+        self.net
+            .set_distance_kernel(c)
+            .map_err(|e| PoseError::Input(e.to_string()))
+    }
+
+    /// Overrides the weights' [`PoseConfig::point_to_plane`].
+    pub fn set_point_to_plane(&mut self, on: bool) {
+        self.net.set_point_to_plane(on);
+    }
+
     /// The motion mapping `src` onto `tgt` after `iterations` iterations (0 = initial pose).
     /// Clouds need 64..=32768 finite points; iterations at most 32.
     pub fn pose(

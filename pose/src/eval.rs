@@ -303,6 +303,14 @@ pub struct EvalPoseArgs {
     /// point (needs the pairs' transforms); measures what better confidences would give
     #[arg(long)]
     pub oracle_confidence: bool,
+    /// Robust distance kernel on the Kabsch confidences (scale on the median distance to the
+    /// target; 0 = off), instead of what the weights' metadata says
+    #[arg(long)]
+    pub distance_kernel: Option<f32>,
+    /// Auxiliary poses fitted point-to-plane (`true`) or point-to-point (`false`), instead of
+    /// what the weights' metadata says
+    #[arg(long)]
+    pub point_to_plane: Option<bool>,
     /// Batch norms use each cloud's own statistics instead of the running estimates (weights
     /// whose metadata says `inference_input_stats = true` do so without this flag)
     #[arg(long)]
@@ -341,6 +349,27 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     if args.bn_batch_stats || args.bn_running_stats {
         est.set_norm_from_input(args.bn_batch_stats);
     }
+    if let Some(c) = args.distance_kernel {
+        est.set_distance_kernel(c)?;
+    }
+    if let Some(on) = args.point_to_plane {
+        est.set_point_to_plane(on);
+    }
+    eprintln!(
+        "distance kernel: {}",
+        match est.net().config().distance_kernel {
+            c if c > 0.0 => format!("{c} x the median distance"),
+            _ => "off".into(),
+        }
+    );
+    eprintln!(
+        "auxiliary pose: {}",
+        if est.net().config().point_to_plane {
+            "point-to-plane"
+        } else {
+            "point-to-point (Kabsch)"
+        }
+    );
     eprintln!(
         "batch norms: {}",
         if est.mode() == rcp_model::Mode::EvalInputStats {

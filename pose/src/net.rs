@@ -54,6 +54,18 @@ pub struct PoseConfig {
     /// with the running estimates vs 0.025 with the cloud's own). Read by the estimator and the
     /// trainer's validation; stored in the weights.
     pub inference_input_stats: bool,
+    /// Robust kernel on the Kabsch confidences, as trimmed ICP drops far pairs: each
+    /// confidence is multiplied by `exp(-(d / (c m))^2)`, where `d` is the distance from the
+    /// warped point to the nearest target point, `m` the median of those distances and `c`
+    /// this value. 0 = off (weights without the key). Partial overlap is what biases the fit
+    /// (see [`crate::overlap`]); the learnt confidences alone did not pick it up (session 6).
+    pub distance_kernel: f32,
+    /// The auxiliary pose fits the auxiliary flows point-to-plane (one Gauss-Newton step from
+    /// the current pose along the target's normals, [`crate::plane`]) instead of
+    /// point-to-point. The Kabsch fit stays in the graph: its gradient passes to the
+    /// confidences and flows, its value is replaced (a straight-through estimate). Off for
+    /// weights without the key.
+    pub point_to_plane: bool,
 }
 
 impl Default for PoseConfig {
@@ -70,6 +82,8 @@ impl Default for PoseConfig {
             leaky_head: false,
             residual_about_centroid: false,
             inference_input_stats: false,
+            distance_kernel: 0.0,
+            point_to_plane: false,
         }
     }
 }
@@ -142,6 +156,9 @@ pub struct RcpPoseNet {
     head1: Linear,
 }
 
+/// Neighbours of the target normals' covariance (point-to-plane auxiliary pose).
+const NORMAL_NEIGHBOURS: usize = 10;
+
 fn level(n: usize, div: usize) -> usize {
     (n / div).max(2)
 }
@@ -202,6 +219,23 @@ fn residual_pose(x: &Tensor) -> Result<PoseTensors> {
     })
 }
 
+/// `exp(-(d / (c m))^2)` per point of `points`: `d` its distance to the nearest point of
+/// `tgt`, `m` the median of those distances (floored at 1e-6), `c` = `scale`.
+pub fn distance_kernel(tgt: &[[f32; 3]], points: &[[f32; 3]], scale: f32) -> Vec<f32> {
+    let (_, d2) = neighbors::knn(tgt, points, 1);
+    let d: Vec<f32> = d2.iter().map(|x| x.sqrt()).collect();
+    let mut sorted = d.clone();
+    sorted.sort_by(f32::total_cmp);
+    let m = sorted
+        .get(sorted.len() / 2)
+        .copied()
+        .unwrap_or(0.0)
+        .max(1e-6);
+    d.iter()
+        .map(|x| (-(x / (scale * m)).powi(2)).exp())
+        .collect()
+}
+
 /// `x -> R (x - c) + c + t`: the motion `(R, t)` with its rotation about `c [1, 3]`.
 fn about_centre(p: &PoseTensors, c: &Tensor) -> Result<PoseTensors> {
     let rc = c.matmul(&p.rotation.t()?)?;
@@ -237,6 +271,21 @@ impl RcpPoseNet {
 
     pub fn config(&self) -> &PoseConfig {
         &self.cfg
+    }
+
+    /// Sets [`PoseConfig::distance_kernel`] (finite, >= 0; 0 = off): it has no weights, so
+    /// an evaluation or a run started from other weights may change it.
+    pub fn set_distance_kernel(&mut self, c: f32) -> Result<()> {
+        if !(c.is_finite() && c >= 0.0) {
+            bail!("distance kernel {c}: must be finite and >= 0");
+        }
+        self.cfg.distance_kernel = c;
+        Ok(())
+    }
+
+    /// Sets [`PoseConfig::point_to_plane`] (no weights of its own either).
+    pub fn set_point_to_plane(&mut self, on: bool) {
+        self.cfg.point_to_plane = on;
     }
 
     /// Poses mapping `src` onto `tgt` after 0..=iterations iterations. Outside `Mode::Train`
@@ -330,6 +379,10 @@ impl RcpPoseNet {
         let ctx = self
             .pointwise_optim_layer
             .context(&tp.levels, &f_tgt, &sx.curvature)?;
+        let target_normals = self
+            .cfg
+            .point_to_plane
+            .then(|| crate::plane::normals(&tp.levels.p1, NORMAL_NEIGHBOURS));
         for _ in 0..iterations {
             let current = poses.last().expect("initial pose").detach();
             let warped = current.apply(&l.t1)?;
@@ -349,10 +402,22 @@ impl RcpPoseNet {
             let logits = self.confidence.forward(&cost)?;
             let w = match &given_weights {
                 Some(w) => w.clone(),
+                None if self.cfg.distance_kernel > 0.0 => {
+                    let k = distance_kernel(&tp.levels.p1, &wl.p4, self.cfg.distance_kernel);
+                    let k = Tensor::from_vec(k, (n4, 1), &Device::Cpu)?.to_dtype(dt)?;
+                    (candle_nn::ops::sigmoid(&logits)? * k)?
+                }
                 None => candle_nn::ops::sigmoid(&logits)?,
             };
             confidence_logits.push(logits);
-            let z = weighted_kabsch(&l.t4, &(&l.t4 + &aux_flow)?, &w)?;
+            let aux_target = (&l.t4 + &aux_flow)?;
+            let z = weighted_kabsch(&l.t4, &aux_target, &w)?;
+            let z = match &target_normals {
+                Some(normals) => {
+                    self.point_to_plane(&z, &current, &wl.p4, &aux_target, &w, &tp, normals)?
+                }
+                None => z,
+            };
             hidden = self
                 .gru
                 .forward(&hidden, &l.t4, &f_w, &cost, &aux_flow, &sx, mode)?;
@@ -384,6 +449,32 @@ impl RcpPoseNet {
             initial_flow,
             confidence_logits,
         })
+    }
+
+    /// The auxiliary pose refitted point-to-plane: `D ∘ z` with the constant `D = P ∘ z⁻¹`, where
+    /// `P` = one point-to-plane step from `current` onto the auxiliary targets (normal of the
+    /// target point nearest to each). Same value as `P`, gradient of the Kabsch fit `z`.
+    #[allow(clippy::too_many_arguments)]
+    fn point_to_plane(
+        &self,
+        z: &PoseTensors,
+        current: &PoseTensors,
+        warped: &[[f32; 3]],
+        aux_target: &Tensor,
+        w: &Tensor,
+        tp: &Pyramid,
+        normals: &[[f32; 3]],
+    ) -> Result<PoseTensors> {
+        let q = tensor_points(&aux_target.detach())?;
+        let (nearest, _) = neighbors::knn(&tp.levels.p1, &q, 1);
+        let n: Vec<[f32; 3]> = nearest.iter().map(|&j| normals[j as usize]).collect();
+        let weights: Vec<f32> = w.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let Some(step) = crate::plane::point_to_plane_step(warped, &q, &n, &weights) else {
+            return Ok(z.clone());
+        };
+        let plane = step.compose(&current.to_rigid()?);
+        let d = plane.compose(&z.to_rigid()?.inverse());
+        PoseTensors::from_rigid(&d, self.dtype)?.compose(z)
     }
 
     /// Convenience for tests and tools: the cloud as a tensor of this network's dtype.
@@ -576,6 +667,65 @@ mod tests {
         assert!(
             net.forward_with_confidences(&pair.src, &pair.tgt, 1, mode, &short)
                 .is_err()
+        );
+    }
+
+    #[test]
+    fn distance_kernel_keeps_near_points_and_drops_far_ones() {
+        let tgt: Vec<[f32; 3]> = (0..50).map(|i| [i as f32 * 0.02, 0.0, 0.0]).collect();
+        // distances 0.1 (x3) and 1.0: the median is 0.1
+        let points = [
+            [0.0, 0.1, 0.0],
+            [0.5, 0.1, 0.0],
+            [0.9, 0.0, 0.1],
+            [0.4, 1.0, 0.0],
+        ];
+        let k = distance_kernel(&tgt, &points, 2.0);
+        for x in &k[..3] {
+            assert!((x - (-0.25f32).exp()).abs() < 1e-4, "{k:?}");
+        }
+        assert!(k[3] < 1e-10, "{k:?}");
+    }
+
+    #[test]
+    fn point_to_plane_changes_the_value_and_keeps_the_gradient() {
+        let mut p = generate_pose_pair(ShapeSplit::Train, 8);
+        p.src.truncate(512);
+        p.tgt.truncate(512);
+        let truth = truth_tensors(&p.transform.unwrap(), DType::F32).unwrap();
+        let run = |plane: bool| {
+            let cfg = PoseConfig {
+                point_to_plane: plane,
+                distance_kernel: 3.0,
+                ..PoseConfig::training_start()
+            };
+            let (net, vm) = new_trainable(&cfg, 3, DType::F32).unwrap();
+            let out = net.forward(&p.src, &p.tgt, 2, Mode::Train).unwrap();
+            let src = net.points(&p.src).unwrap();
+            let loss = pose_losses(&src, &out, &truth).unwrap().pop().unwrap();
+            let g = loss.backward().unwrap();
+            let data = vm.data().lock().unwrap();
+            let confidence_grad: f32 = data
+                .iter()
+                .filter(|(n, _)| n.starts_with("confidence."))
+                .filter_map(|(_, v)| g.get(v.as_tensor()))
+                .map(|t| {
+                    t.abs()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                })
+                .sum();
+            (loss.to_scalar::<f32>().unwrap(), confidence_grad)
+        };
+        let (kabsch, _) = run(false);
+        let (plane, grad) = run(true);
+        assert!((kabsch - plane).abs() > 1e-5, "{kabsch} {plane}");
+        assert!(
+            grad > 0.0,
+            "the confidences still learn through the Kabsch fit"
         );
     }
 

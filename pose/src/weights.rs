@@ -65,6 +65,8 @@ fn config_metadata(cfg: &PoseConfig) -> Vec<(String, String)> {
             "inference_input_stats".into(),
             cfg.inference_input_stats.to_string(),
         ),
+        ("distance_kernel".into(), cfg.distance_kernel.to_string()),
+        ("point_to_plane".into(), cfg.point_to_plane.to_string()),
     ]
 }
 
@@ -100,6 +102,17 @@ fn config_from_metadata(md: &HashMap<String, String>) -> Result<PoseConfig, Pose
         leaky_head: parse(md, "leaky_head", d.leaky_head)?,
         residual_about_centroid: parse(md, "residual_about_centroid", d.residual_about_centroid)?,
         inference_input_stats: parse(md, "inference_input_stats", d.inference_input_stats)?,
+        distance_kernel: {
+            let c: f32 = parse(md, "distance_kernel", d.distance_kernel)?;
+            if !(c.is_finite() && c >= 0.0) {
+                return Err(PoseError::Metadata {
+                    key: "distance_kernel".into(),
+                    problem: format!("{c}: must be finite and >= 0"),
+                });
+            }
+            c
+        },
+        point_to_plane: parse(md, "point_to_plane", d.point_to_plane)?,
     })
 }
 
@@ -321,6 +334,14 @@ mod tests {
                 rcp_model::Mode::EvalInputStats,
             ),
             (PoseConfig::default(), rcp_model::Mode::Eval),
+            (
+                PoseConfig {
+                    distance_kernel: 3.0,
+                    point_to_plane: true,
+                    ..PoseConfig::training_start()
+                },
+                rcp_model::Mode::EvalInputStats,
+            ),
         ] {
             let (_, vm) = new_trainable(&cfg, 5, DType::F32).unwrap();
             let path = dir.path().join("w.safetensors");
@@ -329,6 +350,25 @@ mod tests {
             assert_eq!(w.config, cfg);
             let est = crate::RcpPoseEstimator::from_safetensors(&path).unwrap();
             assert_eq!(est.mode(), mode);
+        }
+    }
+
+    #[test]
+    fn a_bad_distance_kernel_in_the_metadata_is_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.safetensors");
+        for bad in [-1.0, f32::NAN, f32::INFINITY] {
+            let cfg = PoseConfig {
+                distance_kernel: bad,
+                ..PoseConfig::default()
+            };
+            let (_, vm) = new_trainable(&cfg, 5, DType::F32).unwrap();
+            save_pose_weights(&vm, &cfg, &path, &HashMap::new()).unwrap();
+            match read_pose_weights(&read_file(&path).unwrap(), false) {
+                Err(PoseError::Metadata { key, .. }) => assert_eq!(key, "distance_kernel"),
+                Err(e) => panic!("{bad}: {e}"),
+                Ok(_) => panic!("{bad}: accepted"),
+            }
         }
     }
 

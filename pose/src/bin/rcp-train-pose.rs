@@ -97,6 +97,14 @@ struct Args {
     /// checkpoint.
     #[arg(long)]
     overlap_weight: Option<f64>,
+    /// New runs and --init-from: auxiliary poses fitted point-to-plane (a Gauss-Newton step
+    /// along the target's normals; the Kabsch fit keeps the gradient). Stored in the weights.
+    #[arg(long)]
+    point_to_plane: bool,
+    /// New runs and --init-from: robust kernel on the Kabsch confidences, `exp(-(d / (C m))^2)`
+    /// with `d` the distance to the target and `m` its median (0 = off). Stored in the weights.
+    #[arg(long)]
+    distance_kernel: Option<f32>,
     /// New runs: start as the first runs did (released code's seeded initialisation, no
     /// matching gate) instead of the training start (gated matching, flow heads' last layers at
     /// zero, matching temperature 0.1)
@@ -186,11 +194,13 @@ fn main() -> Result<()> {
     if args.resume
         && (args.matching_weight.is_some()
             || args.overlap_weight.is_some()
+            || args.point_to_plane
+            || args.distance_kernel.is_some()
             || args.released_start
             || protocol_flags)
     {
         bail!(
-            "--matching-weight, --overlap-weight, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
+            "--matching-weight, --overlap-weight, --point-to-plane, --distance-kernel, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
         );
     }
     if args.init_from.is_some() && protocol_flags {
@@ -296,6 +306,12 @@ fn main() -> Result<()> {
     if let Some(w) = args.overlap_weight {
         tr.set_overlap_weight(w)?;
     }
+    if args.point_to_plane {
+        tr.net.set_point_to_plane(true);
+    }
+    if let Some(c) = args.distance_kernel {
+        tr.net.set_distance_kernel(c)?;
+    }
     if let Some(n) = args.pairs_per_step {
         tr.set_pairs_per_step(n)?;
     }
@@ -327,13 +343,15 @@ fn main() -> Result<()> {
     let mut log = Log { file, bar };
     let start = tr.step_count();
     log.line(&format!(
-        "start step {start} args {args:?} seed {seed} matching_weight {} overlap_weight {} pairs_per_step {} ema_decay {:?} protocol {:?} gated_matching {} threads rayon={:?} candle={:?}",
+        "start step {start} args {args:?} seed {seed} matching_weight {} overlap_weight {} pairs_per_step {} ema_decay {:?} protocol {:?} gated_matching {} point_to_plane {} distance_kernel {} threads rayon={:?} candle={:?}",
         tr.matching_weight,
         tr.overlap_weight,
         tr.pairs_per_step,
         tr.ema.as_ref().map(|e| e.decay()),
         tr.protocol,
         tr.net.config().blocks.gated_matching,
+        tr.net.config().point_to_plane,
+        tr.net.config().distance_kernel,
         std::env::var("RAYON_NUM_THREADS").ok(),
         std::env::var("CANDLE_NUM_THREADS").ok()
     ));
