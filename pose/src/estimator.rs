@@ -67,6 +67,11 @@ impl RcpPoseEstimator {
         self.net.set_point_to_plane(on);
     }
 
+    /// Overrides the weights' [`PoseConfig::second_start`].
+    pub fn set_second_start(&mut self, on: bool) {
+        self.net.set_second_start(on);
+    }
+
     /// The motion mapping `src` onto `tgt` after `iterations` iterations (0 = initial pose).
     /// Clouds need 64..=32768 finite points; iterations at most 32.
     pub fn pose(

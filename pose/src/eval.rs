@@ -311,6 +311,10 @@ pub struct EvalPoseArgs {
     /// what the weights' metadata says
     #[arg(long)]
     pub point_to_plane: Option<bool>,
+    /// Iterate also from ICP's start and keep the better-aligned pose (`true`), or not
+    /// (`false`), instead of what the weights' metadata says
+    #[arg(long)]
+    pub second_start: Option<bool>,
     /// Batch norms use each cloud's own statistics instead of the running estimates (weights
     /// whose metadata says `inference_input_stats = true` do so without this flag)
     #[arg(long)]
@@ -355,6 +359,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     if let Some(on) = args.point_to_plane {
         est.set_point_to_plane(on);
     }
+    if let Some(on) = args.second_start {
+        est.set_second_start(on);
+    }
     eprintln!(
         "distance kernel: {}",
         match est.net().config().distance_kernel {
@@ -368,6 +375,14 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
             "point-to-plane"
         } else {
             "point-to-point (Kabsch)"
+        }
+    );
+    eprintln!(
+        "starts: {}",
+        if est.net().config().second_start {
+            "the network's initial pose and ICP's start, the better-aligned result"
+        } else {
+            "the network's initial pose"
         }
     );
     eprintln!(

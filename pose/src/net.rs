@@ -66,6 +66,12 @@ pub struct PoseConfig {
     /// confidences and flows, its value is replaced (a straight-through estimate). Off for
     /// weights without the key.
     pub point_to_plane: bool,
+    /// Inference runs the iterations twice, from the network's initial pose and from ICP's
+    /// start (identity rotation, centroids matched), and keeps the final pose with the lower
+    /// [`trimmed_alignment_cost`]. Training runs the network's start only. Off for weights
+    /// without the key. A wrong initial rotation ends in a wrong basin that the iterations do
+    /// not leave; session 6 measured what a second start recovers (pose/README).
+    pub second_start: bool,
 }
 
 impl Default for PoseConfig {
@@ -84,6 +90,7 @@ impl Default for PoseConfig {
             inference_input_stats: false,
             distance_kernel: 0.0,
             point_to_plane: false,
+            second_start: false,
         }
     }
 }
@@ -236,6 +243,20 @@ pub fn distance_kernel(tgt: &[[f32; 3]], points: &[[f32; 3]], scale: f32) -> Vec
         .collect()
 }
 
+/// Share of the moved source that [`trimmed_alignment_cost`] averages: the protocol keeps 70 %
+/// of each cloud, so about that much of the source has a counterpart.
+pub const ALIGNMENT_KEEP: f64 = 0.7;
+
+/// Mean distance from the nearest [`ALIGNMENT_KEEP`] share of `moved` to `tgt` (trimmed, so
+/// the part of the source the target lacks does not count).
+pub fn trimmed_alignment_cost(moved: &[[f32; 3]], tgt: &[[f32; 3]]) -> f32 {
+    let (_, d2) = neighbors::knn(tgt, moved, 1);
+    let mut d: Vec<f32> = d2.iter().map(|x| x.sqrt()).collect();
+    d.sort_by(f32::total_cmp);
+    let n = ((d.len() as f64 * ALIGNMENT_KEEP).ceil() as usize).clamp(1, d.len().max(1));
+    d[..n.min(d.len())].iter().sum::<f32>() / n as f32
+}
+
 /// `x -> R (x - c) + c + t`: the motion `(R, t)` with its rotation about `c [1, 3]`.
 fn about_centre(p: &PoseTensors, c: &Tensor) -> Result<PoseTensors> {
     let rc = c.matmul(&p.rotation.t()?)?;
@@ -286,6 +307,11 @@ impl RcpPoseNet {
     /// Sets [`PoseConfig::point_to_plane`] (no weights of its own either).
     pub fn set_point_to_plane(&mut self, on: bool) {
         self.cfg.point_to_plane = on;
+    }
+
+    /// Sets [`PoseConfig::second_start`] (inference only, no weights).
+    pub fn set_second_start(&mut self, on: bool) {
+        self.cfg.second_start = on;
     }
 
     /// Poses mapping `src` onto `tgt` after 0..=iterations iterations. Outside `Mode::Train`
@@ -354,15 +380,13 @@ impl RcpPoseNet {
         let initial =
             weighted_kabsch_with_prior(&l.t4, &(&l.t4 + &flow_lr)?, &uniform, Some(&prior))?;
         let mut poses = vec![initial];
-        let mut auxiliary = Vec::new();
-        let mut confidence_logits = Vec::new();
         if iterations == 0 {
             return Ok(PoseOutput {
                 poses,
-                auxiliary,
+                auxiliary: Vec::new(),
                 matched,
                 initial_flow,
-                confidence_logits,
+                confidence_logits: Vec::new(),
             });
         }
         let given_weights = match confidences {
@@ -375,7 +399,6 @@ impl RcpPoseNet {
             }
             None => None,
         };
-        let mut hidden = self.gru.hidden_init(&l.t4, &f_src, &sx, mode)?;
         let ctx = self
             .pointwise_optim_layer
             .context(&tp.levels, &f_tgt, &sx.curvature)?;
@@ -383,64 +406,97 @@ impl RcpPoseNet {
             .cfg
             .point_to_plane
             .then(|| crate::plane::normals(&tp.levels.p1, NORMAL_NEIGHBOURS));
-        for _ in 0..iterations {
-            let current = poses.last().expect("initial pose").detach();
-            let warped = current.apply(&l.t1)?;
-            let warped_lr = current.apply(&l.t4)?;
-            let flow_lr = (&warped_lr - &l.t4)?;
-            let wl = Levels::new(tensor_points(&warped)?, &sp.fps2, &sp.fps4, dt)?;
-            let f_w = self.feature_extraction.forward(&wl, mode)?;
-            let attention_mode = if fused_attention { mode } else { Mode::Train };
-            let (aux_flow, cost) = self.pointwise_optim_layer.forward_with_mode(
-                &wl,
-                &f_w,
-                &tp.levels,
-                &ctx,
-                &flow_lr,
-                attention_mode,
-            )?;
-            let logits = self.confidence.forward(&cost)?;
-            let w = match &given_weights {
-                Some(w) => w.clone(),
-                None if self.cfg.distance_kernel > 0.0 => {
-                    let k = distance_kernel(&tp.levels.p1, &wl.p4, self.cfg.distance_kernel);
-                    let k = Tensor::from_vec(k, (n4, 1), &Device::Cpu)?.to_dtype(dt)?;
-                    (candle_nn::ops::sigmoid(&logits)? * k)?
+        // the iterations from one start: (poses, auxiliary poses, confidence logits)
+        let iterate =
+            |start: PoseTensors| -> Result<(Vec<PoseTensors>, Vec<PoseTensors>, Vec<Tensor>)> {
+                let mut poses = vec![start];
+                let mut auxiliary = Vec::new();
+                let mut confidence_logits = Vec::new();
+                let mut hidden = self.gru.hidden_init(&l.t4, &f_src, &sx, mode)?;
+                for _ in 0..iterations {
+                    let current = poses.last().expect("initial pose").detach();
+                    let warped = current.apply(&l.t1)?;
+                    let warped_lr = current.apply(&l.t4)?;
+                    let flow_lr = (&warped_lr - &l.t4)?;
+                    let wl = Levels::new(tensor_points(&warped)?, &sp.fps2, &sp.fps4, dt)?;
+                    let f_w = self.feature_extraction.forward(&wl, mode)?;
+                    let attention_mode = if fused_attention { mode } else { Mode::Train };
+                    let (aux_flow, cost) = self.pointwise_optim_layer.forward_with_mode(
+                        &wl,
+                        &f_w,
+                        &tp.levels,
+                        &ctx,
+                        &flow_lr,
+                        attention_mode,
+                    )?;
+                    let logits = self.confidence.forward(&cost)?;
+                    let w = match &given_weights {
+                        Some(w) => w.clone(),
+                        None if self.cfg.distance_kernel > 0.0 => {
+                            let k =
+                                distance_kernel(&tp.levels.p1, &wl.p4, self.cfg.distance_kernel);
+                            let k = Tensor::from_vec(k, (n4, 1), &Device::Cpu)?.to_dtype(dt)?;
+                            (candle_nn::ops::sigmoid(&logits)? * k)?
+                        }
+                        None => candle_nn::ops::sigmoid(&logits)?,
+                    };
+                    confidence_logits.push(logits);
+                    let aux_target = (&l.t4 + &aux_flow)?;
+                    let z = weighted_kabsch(&l.t4, &aux_target, &w)?;
+                    let z = match &target_normals {
+                        Some(normals) => self.point_to_plane(
+                            &z,
+                            &current,
+                            &wl.p4,
+                            &aux_target,
+                            &w,
+                            &tp,
+                            normals,
+                        )?,
+                        None => z,
+                    };
+                    hidden = self
+                        .gru
+                        .forward(&hidden, &l.t4, &f_w, &cost, &aux_flow, &sx, mode)?;
+                    let pooled = hidden.max_keepdim(0)?; // [1, HIDDEN]
+                    let h = self.head0.forward(&pooled)?;
+                    let h = if self.cfg.leaky_head {
+                        candle_nn::ops::leaky_relu(&h, 0.1)?
+                    } else {
+                        h.relu()?
+                    };
+                    let r = self
+                        .head1
+                        .forward(&h)?
+                        .affine(self.cfg.residual_scale, 0.0)?;
+                    let dz = residual_pose(&r)?;
+                    let dz = if self.cfg.residual_about_centroid {
+                        let c = z.apply(&l.t4)?.mean_keepdim(0)?.detach(); // [1, 3]
+                        about_centre(&dz, &c)?
+                    } else {
+                        dz
+                    };
+                    poses.push(dz.compose(&z)?);
+                    auxiliary.push(z);
                 }
-                None => candle_nn::ops::sigmoid(&logits)?,
+                Ok((poses, auxiliary, confidence_logits))
             };
-            confidence_logits.push(logits);
-            let aux_target = (&l.t4 + &aux_flow)?;
-            let z = weighted_kabsch(&l.t4, &aux_target, &w)?;
-            let z = match &target_normals {
-                Some(normals) => {
-                    self.point_to_plane(&z, &current, &wl.p4, &aux_target, &w, &tp, normals)?
-                }
-                None => z,
+        let (mut poses, mut auxiliary, mut confidence_logits) = iterate(poses.remove(0))?;
+        if self.cfg.second_start && mode != Mode::Train {
+            // ICP's start: identity rotation, centroid onto centroid
+            let shift = (tp.levels.t1.mean_keepdim(0)? - l.t1.mean_keepdim(0)?)?;
+            let start = PoseTensors {
+                rotation: Tensor::eye(3, dt, &Device::Cpu)?,
+                translation: shift,
             };
-            hidden = self
-                .gru
-                .forward(&hidden, &l.t4, &f_w, &cost, &aux_flow, &sx, mode)?;
-            let pooled = hidden.max_keepdim(0)?; // [1, HIDDEN]
-            let h = self.head0.forward(&pooled)?;
-            let h = if self.cfg.leaky_head {
-                candle_nn::ops::leaky_relu(&h, 0.1)?
-            } else {
-                h.relu()?
+            let other = iterate(start)?;
+            let cost = |p: &PoseTensors| -> Result<f32> {
+                Ok(trimmed_alignment_cost(&p.to_rigid()?.apply_all(src), tgt))
             };
-            let r = self
-                .head1
-                .forward(&h)?
-                .affine(self.cfg.residual_scale, 0.0)?;
-            let dz = residual_pose(&r)?;
-            let dz = if self.cfg.residual_about_centroid {
-                let c = z.apply(&l.t4)?.mean_keepdim(0)?.detach(); // [1, 3]
-                about_centre(&dz, &c)?
-            } else {
-                dz
-            };
-            poses.push(dz.compose(&z)?);
-            auxiliary.push(z);
+            let last = |v: &Vec<PoseTensors>| v.last().cloned().expect("a pose");
+            if cost(&last(&other.0))? < cost(&last(&poses))? {
+                (poses, auxiliary, confidence_logits) = other;
+            }
         }
         Ok(PoseOutput {
             poses,
@@ -727,6 +783,62 @@ mod tests {
             grad > 0.0,
             "the confidences still learn through the Kabsch fit"
         );
+    }
+
+    #[test]
+    fn trimmed_cost_ignores_the_points_the_target_lacks() {
+        let tgt: Vec<[f32; 3]> = (0..100).map(|i| [i as f32 * 0.01, 0.0, 0.0]).collect();
+        assert_eq!(trimmed_alignment_cost(&tgt, &tgt), 0.0);
+        // 25 % of the source far away: outside the kept 70 %, no cost
+        let mut src = tgt[..75].to_vec();
+        src.extend((0..25).map(|i| [5.0, i as f32, 0.0]));
+        assert_eq!(trimmed_alignment_cost(&src, &tgt), 0.0);
+        // everything shifted by 0.1 off the line: cost 0.1
+        let off: Vec<[f32; 3]> = tgt.iter().map(|p| [p[0], 0.1, 0.0]).collect();
+        assert!((trimmed_alignment_cost(&off, &tgt) - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn second_start_keeps_the_better_aligned_run_and_training_ignores_it() {
+        // the shipped weights, so that the network's start is a real, sometimes wrong, guess
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../weights/rcp-pose.safetensors"
+        );
+        let w = crate::weights::read_pose_weights(&std::fs::read(path).unwrap(), false).unwrap();
+        let build = |second_start: bool| {
+            let cfg = PoseConfig {
+                point_to_plane: true,
+                second_start,
+                ..w.config.clone()
+            };
+            let vb = VarBuilder::from_tensors(w.tensors.clone(), DType::F32, &Device::Cpu);
+            RcpPoseNet::new(vb, &cfg).unwrap()
+        };
+        let (net1, net2) = (build(false), build(true));
+        let mode = w.config.inference_mode();
+        let last = |o: &PoseOutput| o.poses.last().unwrap().to_rigid().unwrap();
+        let mut switched = 0;
+        for seed in 0..6 {
+            let pair = generate_pose_pair(ShapeSplit::Validation, 2_000_000 + seed);
+            let cost =
+                |o: &PoseOutput| trimmed_alignment_cost(&last(o).apply_all(&pair.src), &pair.tgt);
+            let a = net1.forward(&pair.src, &pair.tgt, 3, mode).unwrap();
+            let b = net2.forward(&pair.src, &pair.tgt, 3, mode).unwrap();
+            assert!(cost(&b) <= cost(&a), "{} > {}", cost(&b), cost(&a));
+            if last(&a) != last(&b) {
+                // the other run started at ICP's start: identity rotation
+                assert!(b.poses[0].to_rigid().unwrap().angle_degrees() < 1e-3);
+                assert!(cost(&b) < cost(&a));
+                switched += 1;
+            }
+            if seed == 0 {
+                let a = net1.forward(&pair.src, &pair.tgt, 1, Mode::Train).unwrap();
+                let b = net2.forward(&pair.src, &pair.tgt, 1, Mode::Train).unwrap();
+                assert_eq!(last(&a), last(&b), "training runs one start");
+            }
+        }
+        assert!(switched > 0, "no pair took the second start");
     }
 
     #[test]

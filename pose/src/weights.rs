@@ -67,6 +67,7 @@ fn config_metadata(cfg: &PoseConfig) -> Vec<(String, String)> {
         ),
         ("distance_kernel".into(), cfg.distance_kernel.to_string()),
         ("point_to_plane".into(), cfg.point_to_plane.to_string()),
+        ("second_start".into(), cfg.second_start.to_string()),
     ]
 }
 
@@ -113,6 +114,7 @@ fn config_from_metadata(md: &HashMap<String, String>) -> Result<PoseConfig, Pose
             c
         },
         point_to_plane: parse(md, "point_to_plane", d.point_to_plane)?,
+        second_start: parse(md, "second_start", d.second_start)?,
     })
 }
 
@@ -338,6 +340,7 @@ mod tests {
                 PoseConfig {
                     distance_kernel: 3.0,
                     point_to_plane: true,
+                    second_start: true,
                     ..PoseConfig::training_start()
                 },
                 rcp_model::Mode::EvalInputStats,
