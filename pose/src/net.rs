@@ -23,7 +23,7 @@ use rcp_model::blocks::{Group, Linear, points_tensor, tensor_points};
 use rcp_model::neighbors;
 use rcp_model::net::{
     FeatureExtraction, FeatureMatching, GruReg, HIDDEN, Levels, PointWiseOptimLayer, Pyramid,
-    SourceContext, check_points,
+    SourceContext, TargetContext, check_points,
 };
 use rcp_model::{MAX_ITERATIONS, Mode, RcpConfig};
 
@@ -147,6 +147,27 @@ pub struct PoseOutput {
 /// weights (one per point). A diagnostic: with the true overlap it measures how far better
 /// confidences could take the network ([`crate::overlap`]).
 pub type ConfidenceOverride<'a> = &'a dyn Fn(&[[f32; 3]]) -> Vec<f32>;
+
+/// What the iterations of one forward share, whatever their start.
+struct Run<'a> {
+    source: &'a Pyramid,
+    target: &'a Pyramid,
+    sx: &'a SourceContext,
+    f_src: &'a Tensor,
+    context: &'a TargetContext,
+    target_normals: Option<Vec<[f32; 3]>>,
+    given_weights: Option<Tensor>,
+    mode: Mode,
+    fused_attention: bool,
+}
+
+/// The poses of the iterations from one start (index 0 = the start), their auxiliary poses
+/// and confidence logits.
+struct Track {
+    poses: Vec<PoseTensors>,
+    auxiliary: Vec<PoseTensors>,
+    confidence_logits: Vec<Tensor>,
+}
 
 #[derive(Clone, Debug)]
 pub struct RcpPoseNet {
@@ -379,10 +400,9 @@ impl RcpPoseNet {
         let prior = (self.init_prior_logit.exp()? + 1.0)?.log()?; // softplus, 0.69 at start
         let initial =
             weighted_kabsch_with_prior(&l.t4, &(&l.t4 + &flow_lr)?, &uniform, Some(&prior))?;
-        let mut poses = vec![initial];
         if iterations == 0 {
             return Ok(PoseOutput {
-                poses,
+                poses: vec![initial],
                 auxiliary: Vec::new(),
                 matched,
                 initial_flow,
@@ -406,82 +426,22 @@ impl RcpPoseNet {
             .cfg
             .point_to_plane
             .then(|| crate::plane::normals(&tp.levels.p1, NORMAL_NEIGHBOURS));
-        // the iterations from one start: (poses, auxiliary poses, confidence logits)
-        let iterate =
-            |start: PoseTensors| -> Result<(Vec<PoseTensors>, Vec<PoseTensors>, Vec<Tensor>)> {
-                let mut poses = vec![start];
-                let mut auxiliary = Vec::new();
-                let mut confidence_logits = Vec::new();
-                let mut hidden = self.gru.hidden_init(&l.t4, &f_src, &sx, mode)?;
-                for _ in 0..iterations {
-                    let current = poses.last().expect("initial pose").detach();
-                    let warped = current.apply(&l.t1)?;
-                    let warped_lr = current.apply(&l.t4)?;
-                    let flow_lr = (&warped_lr - &l.t4)?;
-                    let wl = Levels::new(tensor_points(&warped)?, &sp.fps2, &sp.fps4, dt)?;
-                    let f_w = self.feature_extraction.forward(&wl, mode)?;
-                    let attention_mode = if fused_attention { mode } else { Mode::Train };
-                    let (aux_flow, cost) = self.pointwise_optim_layer.forward_with_mode(
-                        &wl,
-                        &f_w,
-                        &tp.levels,
-                        &ctx,
-                        &flow_lr,
-                        attention_mode,
-                    )?;
-                    let logits = self.confidence.forward(&cost)?;
-                    let w = match &given_weights {
-                        Some(w) => w.clone(),
-                        None if self.cfg.distance_kernel > 0.0 => {
-                            let k =
-                                distance_kernel(&tp.levels.p1, &wl.p4, self.cfg.distance_kernel);
-                            let k = Tensor::from_vec(k, (n4, 1), &Device::Cpu)?.to_dtype(dt)?;
-                            (candle_nn::ops::sigmoid(&logits)? * k)?
-                        }
-                        None => candle_nn::ops::sigmoid(&logits)?,
-                    };
-                    confidence_logits.push(logits);
-                    let aux_target = (&l.t4 + &aux_flow)?;
-                    let z = weighted_kabsch(&l.t4, &aux_target, &w)?;
-                    let z = match &target_normals {
-                        Some(normals) => self.point_to_plane(
-                            &z,
-                            &current,
-                            &wl.p4,
-                            &aux_target,
-                            &w,
-                            &tp,
-                            normals,
-                        )?,
-                        None => z,
-                    };
-                    hidden = self
-                        .gru
-                        .forward(&hidden, &l.t4, &f_w, &cost, &aux_flow, &sx, mode)?;
-                    let pooled = hidden.max_keepdim(0)?; // [1, HIDDEN]
-                    let h = self.head0.forward(&pooled)?;
-                    let h = if self.cfg.leaky_head {
-                        candle_nn::ops::leaky_relu(&h, 0.1)?
-                    } else {
-                        h.relu()?
-                    };
-                    let r = self
-                        .head1
-                        .forward(&h)?
-                        .affine(self.cfg.residual_scale, 0.0)?;
-                    let dz = residual_pose(&r)?;
-                    let dz = if self.cfg.residual_about_centroid {
-                        let c = z.apply(&l.t4)?.mean_keepdim(0)?.detach(); // [1, 3]
-                        about_centre(&dz, &c)?
-                    } else {
-                        dz
-                    };
-                    poses.push(dz.compose(&z)?);
-                    auxiliary.push(z);
-                }
-                Ok((poses, auxiliary, confidence_logits))
-            };
-        let (mut poses, mut auxiliary, mut confidence_logits) = iterate(poses.remove(0))?;
+        let run = Run {
+            source: &sp,
+            target: &tp,
+            sx: &sx,
+            f_src: &f_src,
+            context: &ctx,
+            target_normals,
+            given_weights,
+            mode,
+            fused_attention,
+        };
+        let Track {
+            mut poses,
+            mut auxiliary,
+            mut confidence_logits,
+        } = self.iterate(&run, initial, iterations)?;
         if self.cfg.second_start && mode != Mode::Train {
             // ICP's start: identity rotation, centroid onto centroid
             let shift = (tp.levels.t1.mean_keepdim(0)? - l.t1.mean_keepdim(0)?)?;
@@ -489,13 +449,17 @@ impl RcpPoseNet {
                 rotation: Tensor::eye(3, dt, &Device::Cpu)?,
                 translation: shift,
             };
-            let other = iterate(start)?;
+            let other = self.iterate(&run, start, iterations)?;
             let cost = |p: &PoseTensors| -> Result<f32> {
                 Ok(trimmed_alignment_cost(&p.to_rigid()?.apply_all(src), tgt))
             };
             let last = |v: &Vec<PoseTensors>| v.last().cloned().expect("a pose");
-            if cost(&last(&other.0))? < cost(&last(&poses))? {
-                (poses, auxiliary, confidence_logits) = other;
+            if cost(&last(&other.poses))? < cost(&last(&poses))? {
+                Track {
+                    poses,
+                    auxiliary,
+                    confidence_logits,
+                } = other;
             }
         }
         Ok(PoseOutput {
@@ -503,6 +467,96 @@ impl RcpPoseNet {
             auxiliary,
             matched,
             initial_flow,
+            confidence_logits,
+        })
+    }
+
+    /// The iterations from `start` (see the module documentation).
+    fn iterate(&self, r: &Run, start: PoseTensors, iterations: usize) -> Result<Track> {
+        let mut poses = vec![start];
+        let mut auxiliary = Vec::new();
+        let mut confidence_logits = Vec::new();
+        let mut hidden = self
+            .gru
+            .hidden_init(&r.source.levels.t4, r.f_src, r.sx, r.mode)?;
+        for _ in 0..iterations {
+            let current = poses.last().expect("initial pose").detach();
+            let warped = current.apply(&r.source.levels.t1)?;
+            let warped_lr = current.apply(&r.source.levels.t4)?;
+            let flow_lr = (&warped_lr - &r.source.levels.t4)?;
+            let wl = Levels::new(
+                tensor_points(&warped)?,
+                &r.source.fps2,
+                &r.source.fps4,
+                self.dtype,
+            )?;
+            let f_w = self.feature_extraction.forward(&wl, r.mode)?;
+            let attention_mode = if r.fused_attention {
+                r.mode
+            } else {
+                Mode::Train
+            };
+            let (aux_flow, cost) = self.pointwise_optim_layer.forward_with_mode(
+                &wl,
+                &f_w,
+                &r.target.levels,
+                r.context,
+                &flow_lr,
+                attention_mode,
+            )?;
+            let logits = self.confidence.forward(&cost)?;
+            let w = match &r.given_weights {
+                Some(w) => w.clone(),
+                None if self.cfg.distance_kernel > 0.0 => {
+                    let k = distance_kernel(&r.target.levels.p1, &wl.p4, self.cfg.distance_kernel);
+                    let k = Tensor::from_vec(k, (r.source.levels.p4.len(), 1), &Device::Cpu)?
+                        .to_dtype(self.dtype)?;
+                    (candle_nn::ops::sigmoid(&logits)? * k)?
+                }
+                None => candle_nn::ops::sigmoid(&logits)?,
+            };
+            confidence_logits.push(logits);
+            let aux_target = (&r.source.levels.t4 + &aux_flow)?;
+            let z = weighted_kabsch(&r.source.levels.t4, &aux_target, &w)?;
+            let z = match &r.target_normals {
+                Some(normals) => {
+                    self.point_to_plane(&z, &current, &wl.p4, &aux_target, &w, r.target, normals)?
+                }
+                None => z,
+            };
+            hidden = self.gru.forward(
+                &hidden,
+                &r.source.levels.t4,
+                &f_w,
+                &cost,
+                &aux_flow,
+                r.sx,
+                r.mode,
+            )?;
+            let pooled = hidden.max_keepdim(0)?; // [1, HIDDEN]
+            let h = self.head0.forward(&pooled)?;
+            let h = if self.cfg.leaky_head {
+                candle_nn::ops::leaky_relu(&h, 0.1)?
+            } else {
+                h.relu()?
+            };
+            let residual = self
+                .head1
+                .forward(&h)?
+                .affine(self.cfg.residual_scale, 0.0)?;
+            let dz = residual_pose(&residual)?;
+            let dz = if self.cfg.residual_about_centroid {
+                let c = z.apply(&r.source.levels.t4)?.mean_keepdim(0)?.detach(); // [1, 3]
+                about_centre(&dz, &c)?
+            } else {
+                dz
+            };
+            poses.push(dz.compose(&z)?);
+            auxiliary.push(z);
+        }
+        Ok(Track {
+            poses,
+            auxiliary,
             confidence_logits,
         })
     }
