@@ -126,6 +126,9 @@ pub struct EstimatorOptions {
     pub pose_weights: Option<PathBuf>,
     /// What follows the registration network for `rcp` pose requests.
     pub pose_refine: PoseRefine,
+    /// Whether the registration network also iterates from ICP's start and keeps the
+    /// better-aligned pose; `None` = what the weights' metadata says.
+    pub pose_second_start: Option<bool>,
     pub icp: crate::icp::IcpSettings,
 }
 
@@ -149,6 +152,7 @@ pub fn build(
             options.weights.as_ref(),
             options.pose_weights.as_ref(),
             options.pose_refine,
+            options.pose_second_start,
         )?)),
     }
 }

@@ -43,6 +43,12 @@ struct Args {
     /// `icp` refines its pose with point-to-point ICP started there, `none` returns it as is.
     #[arg(long, value_enum, default_value_t = PoseRefine::None)]
     pose_refine: PoseRefine,
+    /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
+    /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
+    /// pose, at twice the cost; `false`: the network's own start only. Default: what the pose
+    /// weights' metadata says (`second_start`).
+    #[arg(long)]
+    pose_second_start: Option<bool>,
     /// Largest cloud (points, each of source and target) a request may carry. Sets the size of
     /// the preallocated reply memory: max_clients * 2 * max_in_flight * 3 * N * 12 bytes.
     #[arg(long, default_value_t = rcp_proto::DEFAULT_MAX_POINTS)]
@@ -141,6 +147,7 @@ fn main() -> ExitCode {
             weights: args.weights.clone(),
             pose_weights: args.pose_weights.clone(),
             pose_refine: args.pose_refine,
+            pose_second_start: args.pose_second_start,
             icp: IcpSettings {
                 max_iterations: args.icp_max_iterations,
                 max_correspondence_distance: args

@@ -60,6 +60,7 @@ impl RcpEstimator {
         flow_weights: Option<&PathBuf>,
         pose_weights: Option<&PathBuf>,
         pose_refine: PoseRefine,
+        pose_second_start: Option<bool>,
     ) -> Result<Self, RcpLoadError> {
         let flow = match flow_weights {
             Some(p) => RcpFlowEstimator::from_safetensors(p),
@@ -69,7 +70,7 @@ impl RcpEstimator {
             origin: origin(flow_weights.map(PathBuf::as_path)),
             source,
         })?;
-        let pose = match pose_weights {
+        let mut pose = match pose_weights {
             Some(p) => RcpPoseEstimator::from_safetensors(p),
             None => RcpPoseEstimator::from_bytes(SHIPPED_POSE_WEIGHTS),
         }
@@ -77,6 +78,9 @@ impl RcpEstimator {
             origin: origin(pose_weights.map(PathBuf::as_path)),
             source,
         })?;
+        if let Some(on) = pose_second_start {
+            pose.set_second_start(on);
+        }
         Ok(Self {
             flow,
             pose,
@@ -160,5 +164,24 @@ impl Estimator for RcpEstimator {
             preprocess: std::time::Duration::ZERO,
             model,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pose_second_start_follows_the_flag_or_the_weights() {
+        let shipped = RcpPoseEstimator::from_bytes(SHIPPED_POSE_WEIGHTS).unwrap();
+        let from_weights = shipped.net().config().second_start;
+        for (flag, want) in [
+            (None, from_weights),
+            (Some(true), true),
+            (Some(false), false),
+        ] {
+            let est = RcpEstimator::load(None, None, PoseRefine::None, flag).unwrap();
+            assert_eq!(est.pose.net().config().second_start, want, "{flag:?}");
+        }
     }
 }

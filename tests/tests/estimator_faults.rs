@@ -112,6 +112,7 @@ impl InProcess {
                 weights: None,
                 pose_weights: None,
                 pose_refine: PoseRefine::None,
+                pose_second_start: None,
                 icp: IcpSettings::default(),
             },
             max_points: 4096,
