@@ -7,7 +7,7 @@
 //! ICP's 0.125, against 0.02 and 0.0007 on uncropped pairs: the non-overlapping points pull the
 //! fit. The confidences are the network's only way to drop them.
 
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{Device, Result, Tensor};
 use rcp_geom::RigidTransform;
 
 /// A source point counts as overlapping when the true motion brings it within this distance
@@ -37,11 +37,6 @@ pub fn bce_with_logits(logits: &Tensor, labels: &[f32]) -> Result<Tensor> {
     // max(x, 0) - x y + log(1 + exp(-|x|))
     let soft = ((logits.abs()?.neg()?.exp()? + 1.0)?).log()?;
     ((logits.relu()? - (logits * y)?)? + soft)?.mean_all()
-}
-
-/// Labels as a `[n, 1]` tensor (the oracle's confidences).
-pub fn labels_tensor(labels: &[f32], dtype: DType) -> Result<Tensor> {
-    Tensor::from_slice(labels, (labels.len(), 1), &Device::Cpu)?.to_dtype(dtype)
 }
 
 #[cfg(test)]
