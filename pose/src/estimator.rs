@@ -108,10 +108,7 @@ impl RcpPoseEstimator {
             .net
             .forward_with_confidences(src, tgt, iterations, self.mode, &labels)
             .map_err(|e| PoseError::Input(e.to_string()))?;
-        out.poses
-            .iter()
-            .map(|p| p.to_rigid().map_err(PoseError::Candle))
-            .collect()
+        rigid_poses(&out)
     }
 
     /// Poses after every iteration 0..=iterations (for ablation tables).
@@ -125,11 +122,16 @@ impl RcpPoseEstimator {
             .net
             .forward(src, tgt, iterations, self.mode)
             .map_err(|e| PoseError::Input(e.to_string()))?;
-        out.poses
-            .iter()
-            .map(|p| p.to_rigid().map_err(PoseError::Candle))
-            .collect()
+        rigid_poses(&out)
     }
+}
+
+/// A forward's poses (initial pose first) as plain transforms.
+fn rigid_poses(out: &crate::net::PoseOutput) -> Result<Vec<RigidTransform>, PoseError> {
+    out.poses
+        .iter()
+        .map(|p| p.to_rigid().map_err(PoseError::Candle))
+        .collect()
 }
 
 /// Point-to-point ICP of `src` onto `tgt` (rcp-geom's, default parameters) started from

@@ -86,6 +86,10 @@ pub struct EvalReport {
     pub iterations: usize,
     /// the model ran with the true overlap as its Kabsch confidences (`--oracle-confidence`)
     pub oracle_confidence: bool,
+    /// the weight-free options the model ran with (the weights' metadata or the overrides)
+    pub point_to_plane: bool,
+    pub distance_kernel: f32,
+    pub second_start: bool,
     pub model: Summary,
     pub icp: Summary,
     pub mean_model_ms: f64,
@@ -205,6 +209,9 @@ pub fn evaluate_with(
         weights: weights_name.to_string(),
         iterations,
         oracle_confidence: opts.oracle_confidence,
+        point_to_plane: est.net().config().point_to_plane,
+        distance_kernel: est.net().config().distance_kernel,
+        second_start: est.net().config().second_start,
         model: summarise(&results.iter().map(|r| r.model).collect::<Vec<_>>()),
         icp: summarise(&results.iter().map(|r| r.icp).collect::<Vec<_>>()),
         mean_model_ms: results.iter().map(|r| r.model_ms).sum::<f64>() / n,
@@ -233,7 +240,7 @@ pub fn format_table(r: &EvalReport) -> String {
         )
     };
     let mut out = format!(
-        "{} pairs, model {} with {} iterations{}\n\n",
+        "{} pairs, model {} with {} iterations{}; auxiliary pose {}, distance kernel {}, {}\n\n",
         r.model.pairs,
         r.weights,
         r.iterations,
@@ -241,6 +248,20 @@ pub fn format_table(r: &EvalReport) -> String {
             " (diagnostic: Kabsch confidences = the true overlap)"
         } else {
             ""
+        },
+        if r.point_to_plane {
+            "point-to-plane"
+        } else {
+            "point-to-point"
+        },
+        match r.distance_kernel {
+            c if c > 0.0 => format!("{c} x the median distance"),
+            _ => "off".into(),
+        },
+        if r.second_start {
+            "two starts (the network's and ICP's)"
+        } else {
+            "the network's start"
         }
     );
     out += "| method | MAE(R) deg | MAE(t) | Error(R) deg | Error(t) | median Error(R) | median Error(t) | ms/pair |\n";
@@ -363,29 +384,6 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
         est.set_second_start(on);
     }
     eprintln!(
-        "distance kernel: {}",
-        match est.net().config().distance_kernel {
-            c if c > 0.0 => format!("{c} x the median distance"),
-            _ => "off".into(),
-        }
-    );
-    eprintln!(
-        "auxiliary pose: {}",
-        if est.net().config().point_to_plane {
-            "point-to-plane"
-        } else {
-            "point-to-point (Kabsch)"
-        }
-    );
-    eprintln!(
-        "starts: {}",
-        if est.net().config().second_start {
-            "the network's initial pose and ICP's start, the better-aligned result"
-        } else {
-            "the network's initial pose"
-        }
-    );
-    eprintln!(
         "batch norms: {}",
         if est.mode() == rcp_model::Mode::EvalInputStats {
             "each cloud's own statistics"
@@ -496,6 +494,9 @@ mod tests {
         .unwrap();
         assert!(ro.oracle_confidence && !r.oracle_confidence);
         assert!(format_table(&ro).contains("the true overlap"));
+        // the options the model ran with are in the report and the title
+        assert!(!r.point_to_plane && r.distance_kernel == 0.0 && !r.second_start);
+        assert!(format_table(&r).contains("auxiliary pose point-to-point, distance kernel off"));
         for (p, (_, pair)) in ro.pairs.iter().zip(&back) {
             let truth = transform_of(pair).unwrap();
             let want = est

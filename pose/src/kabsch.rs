@@ -224,17 +224,23 @@ impl PoseTensors {
         })
     }
 
+    /// A 4 x 4 rigid matrix (rows) as constant tensors of `dtype`.
+    pub fn from_rows(m: &[[f64; 4]; 4], dtype: DType) -> Result<Self> {
+        let r: Vec<f64> = (0..3).flat_map(|i| (0..3).map(move |j| m[i][j])).collect();
+        let t = vec![m[0][3], m[1][3], m[2][3]];
+        Ok(Self {
+            rotation: Tensor::from_vec(r, (3, 3), &Device::Cpu)?.to_dtype(dtype)?,
+            translation: Tensor::from_vec(t, (1, 3), &Device::Cpu)?.to_dtype(dtype)?,
+        })
+    }
+
     /// A plain transform as constant tensors of `dtype`.
     pub fn from_rigid(t: &rcp_geom::RigidTransform, dtype: DType) -> Result<Self> {
         let m = t.matrix();
-        let r: Vec<f64> = (0..3)
-            .flat_map(|i| (0..3).map(move |j| m[(i, j)]))
-            .collect();
-        let tr = vec![m[(0, 3)], m[(1, 3)], m[(2, 3)]];
-        Ok(Self {
-            rotation: Tensor::from_vec(r, (3, 3), &Device::Cpu)?.to_dtype(dtype)?,
-            translation: Tensor::from_vec(tr, (1, 3), &Device::Cpu)?.to_dtype(dtype)?,
-        })
+        Self::from_rows(
+            &std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)])),
+            dtype,
+        )
     }
 
     pub fn detach(&self) -> Self {

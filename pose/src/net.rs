@@ -19,6 +19,7 @@
 use crate::kabsch::{PoseTensors, weighted_kabsch, weighted_kabsch_with_prior};
 use candle_core::{D, DType, Device, Result, Tensor, bail};
 use candle_nn::VarBuilder;
+use rcp_geom::GridIndex;
 use rcp_model::blocks::{Group, Linear, points_tensor, tensor_points};
 use rcp_model::neighbors;
 use rcp_model::net::{
@@ -155,6 +156,8 @@ struct Run<'a> {
     sx: &'a SourceContext,
     f_src: &'a Tensor,
     context: &'a TargetContext,
+    /// index of the full-resolution target: distance kernel, normals, point-to-plane matches
+    target_index: GridIndex,
     target_normals: Option<Vec<[f32; 3]>>,
     given_weights: Option<Tensor>,
     mode: Mode,
@@ -247,18 +250,22 @@ fn residual_pose(x: &Tensor) -> Result<PoseTensors> {
     })
 }
 
-/// `exp(-(d / (c m))^2)` per point of `points`: `d` its distance to the nearest point of
-/// `tgt`, `m` the median of those distances (floored at 1e-6), `c` = `scale`.
-pub fn distance_kernel(tgt: &[[f32; 3]], points: &[[f32; 3]], scale: f32) -> Vec<f32> {
-    let (_, d2) = neighbors::knn(tgt, points, 1);
+/// Whether `c` is a usable [`PoseConfig::distance_kernel`].
+pub(crate) fn valid_distance_kernel(c: f32) -> bool {
+    c.is_finite() && c >= 0.0
+}
+
+/// `exp(-(d / (c m))^2)` per point of `points`: `d` its distance to the nearest point of the
+/// target indexed by `tgt`, `m` the median of those distances (floored at 1e-6), `c` = `scale`.
+pub fn distance_kernel(tgt: &GridIndex, points: &[[f32; 3]], scale: f32) -> Vec<f32> {
+    let (_, d2) = tgt.knn(points, 1);
     let d: Vec<f32> = d2.iter().map(|x| x.sqrt()).collect();
-    let mut sorted = d.clone();
-    sorted.sort_by(f32::total_cmp);
-    let m = sorted
-        .get(sorted.len() / 2)
-        .copied()
-        .unwrap_or(0.0)
-        .max(1e-6);
+    let mut scratch = d.clone();
+    let m = match scratch.len() {
+        0 => 0.0,
+        n => *scratch.select_nth_unstable_by(n / 2, f32::total_cmp).1,
+    }
+    .max(1e-6);
     d.iter()
         .map(|x| (-(x / (scale * m)).powi(2)).exp())
         .collect()
@@ -268,10 +275,10 @@ pub fn distance_kernel(tgt: &[[f32; 3]], points: &[[f32; 3]], scale: f32) -> Vec
 /// of each cloud, so about that much of the source has a counterpart.
 pub const ALIGNMENT_KEEP: f64 = 0.7;
 
-/// Mean distance from the nearest [`ALIGNMENT_KEEP`] share of `moved` to `tgt` (trimmed, so
-/// the part of the source the target lacks does not count).
-pub fn trimmed_alignment_cost(moved: &[[f32; 3]], tgt: &[[f32; 3]]) -> f32 {
-    let (_, d2) = neighbors::knn(tgt, moved, 1);
+/// Mean distance from the nearest [`ALIGNMENT_KEEP`] share of `moved` to the target indexed by
+/// `tgt` (trimmed, so the part of the source the target lacks does not count).
+pub fn trimmed_alignment_cost(moved: &[[f32; 3]], tgt: &GridIndex) -> f32 {
+    let (_, d2) = tgt.knn(moved, 1);
     let mut d: Vec<f32> = d2.iter().map(|x| x.sqrt()).collect();
     d.sort_by(f32::total_cmp);
     let n = ((d.len() as f64 * ALIGNMENT_KEEP).ceil() as usize).clamp(1, d.len().max(1));
@@ -318,7 +325,7 @@ impl RcpPoseNet {
     /// Sets [`PoseConfig::distance_kernel`] (finite, >= 0; 0 = off): it has no weights, so
     /// an evaluation or a run started from other weights may change it.
     pub fn set_distance_kernel(&mut self, c: f32) -> Result<()> {
-        if !(c.is_finite() && c >= 0.0) {
+        if !valid_distance_kernel(c) {
             bail!("distance kernel {c}: must be finite and >= 0");
         }
         self.cfg.distance_kernel = c;
@@ -422,16 +429,18 @@ impl RcpPoseNet {
         let ctx = self
             .pointwise_optim_layer
             .context(&tp.levels, &f_tgt, &sx.curvature)?;
+        let target_index = GridIndex::new(&tp.levels.p1);
         let target_normals = self
             .cfg
             .point_to_plane
-            .then(|| crate::plane::normals(&tp.levels.p1, NORMAL_NEIGHBOURS));
+            .then(|| crate::plane::normals(&tp.levels.p1, &target_index, NORMAL_NEIGHBOURS));
         let run = Run {
             source: &sp,
             target: &tp,
             sx: &sx,
             f_src: &f_src,
             context: &ctx,
+            target_index,
             target_normals,
             given_weights,
             mode,
@@ -450,11 +459,14 @@ impl RcpPoseNet {
                 translation: shift,
             };
             let other = self.iterate(&run, start, iterations)?;
-            let cost = |p: &PoseTensors| -> Result<f32> {
-                Ok(trimmed_alignment_cost(&p.to_rigid()?.apply_all(src), tgt))
+            let cost = |track: &[PoseTensors]| -> Result<f32> {
+                let last = track.last().expect("a pose").to_rigid()?;
+                Ok(trimmed_alignment_cost(
+                    &last.apply_all(src),
+                    &run.target_index,
+                ))
             };
-            let last = |v: &Vec<PoseTensors>| v.last().cloned().expect("a pose");
-            if cost(&last(&other.poses))? < cost(&last(&poses))? {
+            if cost(&other.poses)? < cost(&poses)? {
                 Track {
                     poses,
                     auxiliary,
@@ -508,7 +520,7 @@ impl RcpPoseNet {
             let w = match &r.given_weights {
                 Some(w) => w.clone(),
                 None if self.cfg.distance_kernel > 0.0 => {
-                    let k = distance_kernel(&r.target.levels.p1, &wl.p4, self.cfg.distance_kernel);
+                    let k = distance_kernel(&r.target_index, &wl.p4, self.cfg.distance_kernel);
                     let k = Tensor::from_vec(k, (r.source.levels.p4.len(), 1), &Device::Cpu)?
                         .to_dtype(self.dtype)?;
                     (candle_nn::ops::sigmoid(&logits)? * k)?
@@ -518,12 +530,7 @@ impl RcpPoseNet {
             confidence_logits.push(logits);
             let aux_target = (&r.source.levels.t4 + &aux_flow)?;
             let z = weighted_kabsch(&r.source.levels.t4, &aux_target, &w)?;
-            let z = match &r.target_normals {
-                Some(normals) => {
-                    self.point_to_plane(&z, &current, &wl.p4, &aux_target, &w, r.target, normals)?
-                }
-                None => z,
-            };
+            let z = self.point_to_plane(r, z, &current, &wl.p4, &aux_target, &w)?;
             hidden = self.gru.forward(
                 &hidden,
                 &r.source.levels.t4,
@@ -561,30 +568,32 @@ impl RcpPoseNet {
         })
     }
 
-    /// The auxiliary pose refitted point-to-plane: `D ∘ z` with the constant `D = P ∘ z⁻¹`, where
-    /// `P` = one point-to-plane step from `current` onto the auxiliary targets (normal of the
-    /// target point nearest to each). Same value as `P`, gradient of the Kabsch fit `z`.
-    #[allow(clippy::too_many_arguments)]
+    /// With [`PoseConfig::point_to_plane`], the auxiliary pose refitted point-to-plane: `D ∘ z`
+    /// with the constant `D = P ∘ z⁻¹`, where `P` = one point-to-plane step from `current` onto
+    /// the auxiliary targets (normal of the target point nearest to each). Same value as `P`,
+    /// gradient of the Kabsch fit `z`. Without it, `z` itself.
     fn point_to_plane(
         &self,
-        z: &PoseTensors,
+        r: &Run,
+        z: PoseTensors,
         current: &PoseTensors,
         warped: &[[f32; 3]],
         aux_target: &Tensor,
         w: &Tensor,
-        tp: &Pyramid,
-        normals: &[[f32; 3]],
     ) -> Result<PoseTensors> {
+        let Some(normals) = &r.target_normals else {
+            return Ok(z);
+        };
         let q = tensor_points(&aux_target.detach())?;
-        let (nearest, _) = neighbors::knn(&tp.levels.p1, &q, 1);
+        let (nearest, _) = r.target_index.knn(&q, 1);
         let n: Vec<[f32; 3]> = nearest.iter().map(|&j| normals[j as usize]).collect();
         let weights: Vec<f32> = w.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let Some(step) = crate::plane::point_to_plane_step(warped, &q, &n, &weights) else {
-            return Ok(z.clone());
+            return Ok(z);
         };
         let plane = step.compose(&current.to_rigid()?);
         let d = plane.compose(&z.to_rigid()?.inverse());
-        PoseTensors::from_rigid(&d, self.dtype)?.compose(z)
+        PoseTensors::from_rigid(&d, self.dtype)?.compose(&z)
     }
 
     /// Convenience for tests and tools: the cloud as a tensor of this network's dtype.
@@ -622,12 +631,7 @@ pub fn flow_loss(f: &FlowAtPoints, truth: &PoseTensors) -> Result<Tensor> {
 
 /// The ground truth as tensors.
 pub fn truth_tensors(m: &[[f64; 4]; 4], dtype: DType) -> Result<PoseTensors> {
-    let r: Vec<f64> = (0..3).flat_map(|i| (0..3).map(move |j| m[i][j])).collect();
-    let t = vec![m[0][3], m[1][3], m[2][3]];
-    Ok(PoseTensors {
-        rotation: Tensor::from_vec(r, (3, 3), &Device::Cpu)?.to_dtype(dtype)?,
-        translation: Tensor::from_vec(t, (1, 3), &Device::Cpu)?.to_dtype(dtype)?,
-    })
+    PoseTensors::from_rows(m, dtype)
 }
 
 #[cfg(test)]
@@ -790,7 +794,7 @@ mod tests {
             [0.9, 0.0, 0.1],
             [0.4, 1.0, 0.0],
         ];
-        let k = distance_kernel(&tgt, &points, 2.0);
+        let k = distance_kernel(&GridIndex::new(&tgt), &points, 2.0);
         for x in &k[..3] {
             assert!((x - (-0.25f32).exp()).abs() < 1e-4, "{k:?}");
         }
@@ -842,14 +846,15 @@ mod tests {
     #[test]
     fn trimmed_cost_ignores_the_points_the_target_lacks() {
         let tgt: Vec<[f32; 3]> = (0..100).map(|i| [i as f32 * 0.01, 0.0, 0.0]).collect();
-        assert_eq!(trimmed_alignment_cost(&tgt, &tgt), 0.0);
+        let index = GridIndex::new(&tgt);
+        assert_eq!(trimmed_alignment_cost(&tgt, &index), 0.0);
         // 25 % of the source far away: outside the kept 70 %, no cost
         let mut src = tgt[..75].to_vec();
         src.extend((0..25).map(|i| [5.0, i as f32, 0.0]));
-        assert_eq!(trimmed_alignment_cost(&src, &tgt), 0.0);
+        assert_eq!(trimmed_alignment_cost(&src, &index), 0.0);
         // everything shifted by 0.1 off the line: cost 0.1
         let off: Vec<[f32; 3]> = tgt.iter().map(|p| [p[0], 0.1, 0.0]).collect();
-        assert!((trimmed_alignment_cost(&off, &tgt) - 0.1).abs() < 1e-6);
+        assert!((trimmed_alignment_cost(&off, &index) - 0.1).abs() < 1e-6);
     }
 
     #[test]
@@ -875,8 +880,9 @@ mod tests {
         let mut switched = 0;
         for seed in 0..6 {
             let pair = generate_pose_pair(ShapeSplit::Validation, 2_000_000 + seed);
+            let index = GridIndex::new(&pair.tgt);
             let cost =
-                |o: &PoseOutput| trimmed_alignment_cost(&last(o).apply_all(&pair.src), &pair.tgt);
+                |o: &PoseOutput| trimmed_alignment_cost(&last(o).apply_all(&pair.src), &index);
             let a = net1.forward(&pair.src, &pair.tgt, 3, mode).unwrap();
             let b = net2.forward(&pair.src, &pair.tgt, 3, mode).unwrap();
             assert!(cost(&b) <= cost(&a), "{} > {}", cost(&b), cost(&a));

@@ -7,15 +7,15 @@
 //! 0.19 to 0.077 in 7 iterations. Fitting the same correspondences point-to-plane (distance
 //! along the target's normal only) lets the cloud slide, as point-to-plane ICP does.
 
-use rcp_geom::RigidTransform;
 use rcp_geom::nalgebra::{Matrix3, Matrix6, SymmetricEigen, UnitQuaternion, Vector3, Vector6};
+use rcp_geom::{GridIndex, RigidTransform};
 
 /// Unit normals of `points` from the covariance of their `k` nearest neighbours (the
 /// eigenvector of the smallest eigenvalue; the sign is arbitrary, point-to-plane does not
-/// need it).
-pub fn normals(points: &[[f32; 3]], k: usize) -> Vec<[f32; 3]> {
+/// need it). `index` is the index of `points`.
+pub fn normals(points: &[[f32; 3]], index: &GridIndex, k: usize) -> Vec<[f32; 3]> {
     let k = k.min(points.len()).max(1);
-    let (idx, _) = rcp_model::neighbors::knn(points, points, k);
+    let (idx, _) = index.knn(points, k);
     idx.chunks(k)
         .map(|row| {
             let pts: Vec<Vector3<f64>> = row
@@ -106,7 +106,7 @@ mod tests {
     #[test]
     fn normals_of_a_sphere_point_outward_or_inward() {
         let p = sphere(800);
-        for (x, n) in p.iter().zip(normals(&p, 10)) {
+        for (x, n) in p.iter().zip(normals(&p, &GridIndex::new(&p), 10)) {
             let cos = (x[0] * n[0] + x[1] * n[1] + x[2] * n[2]).abs();
             assert!(cos > 0.99, "{x:?} {n:?}");
         }
@@ -119,7 +119,7 @@ mod tests {
             .into_iter()
             .map(|p| [p[0], 0.6 * p[1], 0.4 * p[2]])
             .collect();
-        let n = normals(&y, 10);
+        let n = normals(&y, &GridIndex::new(&y), 10);
         let truth = RigidTransform::new(
             UnitQuaternion::from_euler_angles(0.02, -0.03, 0.015),
             Vector3::new(0.03, -0.02, 0.01),

@@ -278,8 +278,19 @@ pub const MATCHING_WEIGHT_KEY: &str = "matching_weight";
 /// Metadata key of [`Trainer::overlap_weight`] in checkpoints.
 pub const OVERLAP_WEIGHT_KEY: &str = "overlap_weight";
 
-fn valid_matching_weight(w: f64) -> bool {
+fn valid_loss_weight(w: f64) -> bool {
     w.is_finite() && w >= 0.0
+}
+
+/// `w` as the weight of the loss term `what`, or an error naming it.
+fn checked_loss_weight(what: &str, w: f64) -> Result<f64, PoseError> {
+    if valid_loss_weight(w) {
+        Ok(w)
+    } else {
+        Err(PoseError::Input(format!(
+            "{what} weight {w}: must be finite and >= 0"
+        )))
+    }
 }
 
 /// What one step did.
@@ -318,11 +329,7 @@ impl Trainer {
         adam: AdamWConfig,
         matching_weight: f64,
     ) -> Result<Self, PoseError> {
-        if !valid_matching_weight(matching_weight) {
-            return Err(PoseError::Input(format!(
-                "matching weight {matching_weight}: must be finite and >= 0"
-            )));
-        }
+        let matching_weight = checked_loss_weight("matching", matching_weight)?;
         let (net, varmap) = new_trainable(cfg, seed, DType::F32)?;
         let opt = AdamW::new(&varmap, adam)?;
         Ok(Self {
@@ -355,23 +362,13 @@ impl Trainer {
 
     /// Sets the weight of the correspondence loss (finite, >= 0).
     pub fn set_matching_weight(&mut self, w: f64) -> Result<(), PoseError> {
-        if !valid_matching_weight(w) {
-            return Err(PoseError::Input(format!(
-                "matching weight {w}: must be finite and >= 0"
-            )));
-        }
-        self.matching_weight = w;
+        self.matching_weight = checked_loss_weight("matching", w)?;
         Ok(())
     }
 
     /// Sets the weight of the overlap loss (finite, >= 0).
     pub fn set_overlap_weight(&mut self, w: f64) -> Result<(), PoseError> {
-        if !valid_matching_weight(w) {
-            return Err(PoseError::Input(format!(
-                "overlap weight {w}: must be finite and >= 0"
-            )));
-        }
-        self.overlap_weight = w;
+        self.overlap_weight = checked_loss_weight("overlap", w)?;
         Ok(())
     }
 
@@ -472,7 +469,7 @@ impl Trainer {
             Some(v) => v
                 .parse::<f64>()
                 .ok()
-                .filter(|x| valid_matching_weight(*x))
+                .filter(|x| valid_loss_weight(*x))
                 .ok_or_else(|| PoseError::Metadata {
                     key: key.into(),
                     problem: format!("`{v}` is not a finite number >= 0"),

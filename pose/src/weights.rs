@@ -105,7 +105,7 @@ fn config_from_metadata(md: &HashMap<String, String>) -> Result<PoseConfig, Pose
         inference_input_stats: parse(md, "inference_input_stats", d.inference_input_stats)?,
         distance_kernel: {
             let c: f32 = parse(md, "distance_kernel", d.distance_kernel)?;
-            if !(c.is_finite() && c >= 0.0) {
+            if !crate::net::valid_distance_kernel(c) {
                 return Err(PoseError::Metadata {
                     key: "distance_kernel".into(),
                     problem: format!("{c}: must be finite and >= 0"),
