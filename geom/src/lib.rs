@@ -1,13 +1,14 @@
 //! Point-cloud geometry shared by the network, the classical estimator and the tools:
 //! farthest-point sampling, k-nearest neighbours (kiddo's k-d tree and a voxel grid, both exact)
 //! with within-radius queries, 3-NN inverse-distance interpolation, weighted Kabsch and rigid
-//! point-to-point ICP.
+//! point-to-point ICP, and a piecewise-rigid refinement of a scene flow.
 //!
 //! Everything here is plain Rust on `[f32; 3]` points and deterministic for a given input.
 
 mod icp;
 mod kabsch;
 mod neighbours;
+mod refine;
 mod sampling;
 mod transform;
 
@@ -18,6 +19,7 @@ pub use neighbours::{
     GridIndex, InverseDistance, KnnIndex, NearestNeighbours, clamp_to_radius, interpolate,
     knn_brute_force, prefix, three_nn_weights, three_nn_weights_with,
 };
+pub use refine::{PatchRefineParams, refine_flow_by_patches};
 pub use sampling::{canonical_start, farthest_point_sampling, gather_points};
 pub use transform::RigidTransform;
 

@@ -117,6 +117,17 @@ pub enum PoseRefine {
     Icp,
 }
 
+/// `--flow-refine` choices: what the rcp estimator does after the scene-flow network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FlowRefine {
+    /// Piecewise-rigid refinement: patches of the source, moved by the network's flow, are
+    /// fitted onto the target by a few trimmed ICP alternations each
+    /// (`rcp_geom::refine_flow_by_patches` with its default settings).
+    Patches,
+    /// The network's flow as it is.
+    None,
+}
+
 /// Everything an estimator may need from the command line.
 #[derive(Debug, Clone)]
 pub struct EstimatorOptions {
@@ -124,6 +135,8 @@ pub struct EstimatorOptions {
     pub weights: Option<PathBuf>,
     /// Registration weights for `rcp` pose requests (default: the shipped ones).
     pub pose_weights: Option<PathBuf>,
+    /// What follows the scene-flow network for `rcp` flow requests.
+    pub flow_refine: FlowRefine,
     /// What follows the registration network for `rcp` pose requests.
     pub pose_refine: PoseRefine,
     /// Whether the registration network also iterates from ICP's start and keeps the
@@ -151,6 +164,7 @@ pub fn build(
         EstimatorKind::Rcp => Ok(Arc::new(crate::rcp::RcpEstimator::load(
             options.weights.as_ref(),
             options.pose_weights.as_ref(),
+            options.flow_refine,
             options.pose_refine,
             options.pose_second_start,
         )?)),

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use rcp_service::daemon::{self, DaemonConfig};
-use rcp_service::estimator::{EstimatorKind, EstimatorOptions, PoseRefine};
+use rcp_service::estimator::{EstimatorKind, EstimatorOptions, FlowRefine, PoseRefine};
 use rcp_service::icp::IcpSettings;
 
 #[global_allocator]
@@ -39,6 +39,12 @@ struct Args {
     /// default: the shipped `weights/rcp-pose.safetensors`.
     #[arg(long)]
     pose_weights: Option<PathBuf>,
+    /// What follows the scene-flow network for `flow` requests with `--estimator rcp`:
+    /// `patches` fits patches of the source, moved by the network's flow, onto the target by
+    /// trimmed ICP (piecewise-rigid refinement, ~0.1-0.3 s for 8192 points); `none` returns the
+    /// network's flow as it is.
+    #[arg(long, value_enum, default_value_t = FlowRefine::Patches)]
+    flow_refine: FlowRefine,
     /// What follows the registration network for `pose` requests with `--estimator rcp`:
     /// `icp` refines its pose with point-to-point ICP started there, `none` returns it as is.
     #[arg(long, value_enum, default_value_t = PoseRefine::None)]
@@ -146,6 +152,7 @@ fn main() -> ExitCode {
         estimator_options: EstimatorOptions {
             weights: args.weights.clone(),
             pose_weights: args.pose_weights.clone(),
+            flow_refine: args.flow_refine,
             pose_refine: args.pose_refine,
             pose_second_start: args.pose_second_start,
             icp: IcpSettings {

@@ -7,10 +7,11 @@
 
 use std::path::{Path, PathBuf};
 
+use rcp_geom::{PatchRefineParams, refine_flow_by_patches};
 use rcp_model::RcpFlowEstimator;
 use rcp_pose::RcpPoseEstimator;
 
-use crate::estimator::{Estimate, Estimator, EstimatorError, PoseRefine, timed};
+use crate::estimator::{Estimate, Estimator, EstimatorError, FlowRefine, PoseRefine, timed};
 
 // The wire's limits and the network's are written twice (rcp-model knows nothing of the
 // protocol); these keep them equal.
@@ -47,6 +48,7 @@ pub enum RcpLoadError {
 pub struct RcpEstimator {
     flow: RcpFlowEstimator,
     pose: RcpPoseEstimator,
+    flow_refine: FlowRefine,
     pose_refine: PoseRefine,
 }
 
@@ -59,6 +61,7 @@ impl RcpEstimator {
     pub fn load(
         flow_weights: Option<&PathBuf>,
         pose_weights: Option<&PathBuf>,
+        flow_refine: FlowRefine,
         pose_refine: PoseRefine,
         pose_second_start: Option<bool>,
     ) -> Result<Self, RcpLoadError> {
@@ -84,6 +87,7 @@ impl RcpEstimator {
         Ok(Self {
             flow,
             pose,
+            flow_refine,
             pose_refine,
         })
     }
@@ -128,11 +132,19 @@ impl Estimator for RcpEstimator {
         out: &mut [[f32; 3]],
     ) -> Result<Estimate, EstimatorError> {
         check_sizes(source, target)?;
-        let (flow, model) = timed(|| {
+        let (flow, model) = timed(|| -> Result<(), EstimatorError> {
             self.flow
                 .flow_into(source, target, iterations as usize, out)
+                .map_err(|e| EstimatorError(e.to_string()))?;
+            if self.flow_refine == FlowRefine::Patches {
+                let refined =
+                    refine_flow_by_patches(source, target, out, &PatchRefineParams::default())
+                        .map_err(|e| EstimatorError(format!("flow refinement: {e}")))?;
+                out.copy_from_slice(&refined);
+            }
+            Ok(())
         });
-        flow.map_err(|e| EstimatorError(e.to_string()))?;
+        flow?;
         Ok(Estimate {
             transform: None,
             iterations: iterations as u32,
@@ -180,7 +192,8 @@ mod tests {
             (Some(true), true),
             (Some(false), false),
         ] {
-            let est = RcpEstimator::load(None, None, PoseRefine::None, flag).unwrap();
+            let est = RcpEstimator::load(None, None, FlowRefine::Patches, PoseRefine::None, flag)
+                .unwrap();
             assert_eq!(est.pose.net().config().second_start, want, "{flag:?}");
         }
     }

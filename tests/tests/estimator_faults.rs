@@ -13,7 +13,7 @@ use rcp_client::{Client, ClientError};
 use rcp_proto::ErrorCode;
 use rcp_service::daemon::{self, DaemonConfig};
 use rcp_service::estimator::{
-    Estimate, Estimator, EstimatorError, EstimatorKind, EstimatorOptions, PoseRefine,
+    Estimate, Estimator, EstimatorError, EstimatorKind, EstimatorOptions, FlowRefine, PoseRefine,
 };
 use rcp_service::icp::IcpSettings;
 use rcp_tests::*;
@@ -111,6 +111,7 @@ impl InProcess {
             estimator_options: EstimatorOptions {
                 weights: None,
                 pose_weights: None,
+                flow_refine: FlowRefine::Patches,
                 pose_refine: PoseRefine::None,
                 pose_second_start: None,
                 icp: IcpSettings::default(),

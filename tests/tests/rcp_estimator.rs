@@ -115,12 +115,11 @@ fn epe(flow: &[[f32; 3]], truth: &[[f32; 3]]) -> f64 {
     sum / flow.len() as f64
 }
 
-/// The served network is the trained one, not merely a finite one: on simulated LiDAR sweeps
-/// (ego-motion and moving cars) its flow is far closer to the truth than zero flow is.
-#[test]
-fn the_default_daemon_serves_flow_that_beats_zero_flow_on_lidar_sweeps() {
-    let service = unique_service("accuracy");
-    let _daemon = Daemon::start(&service, &["--workers", "1"]);
+/// Sums over two simulated LiDAR sweeps (ego-motion and moving cars) of the EPE3D of the flow
+/// served by an rcpd started with `args`, and of zero flow's.
+fn served_lidar_epe(name: &str, args: &[&str]) -> (f64, f64) {
+    let service = unique_service(name);
+    let _daemon = Daemon::start(&service, args);
     let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
     let (mut model, mut zero) = (0.0, 0.0);
     for seed in [11u64, 12] {
@@ -143,10 +142,26 @@ fn the_default_daemon_serves_flow_that_beats_zero_flow_on_lidar_sweeps() {
         model += epe(&flow.vectors, &truth);
         zero += epe(&vec![[0.0; 3]; truth.len()], &truth);
     }
-    eprintln!("EPE3D sums over 2 sweeps: network {model:.3} m, zero flow {zero:.3} m");
+    (model, zero)
+}
+
+/// The served network is the trained one, not merely a finite one: on simulated LiDAR sweeps
+/// its flow is far closer to the truth than zero flow is, and the default patch refinement
+/// (`--flow-refine patches`) brings it closer still than the network alone (`none`).
+#[test]
+fn the_default_daemon_serves_flow_that_beats_zero_flow_and_the_raw_network_on_lidar_sweeps() {
+    let (refined, zero) = served_lidar_epe("accuracy", &["--workers", "1"]);
+    let (raw, _) = served_lidar_epe("accuracy-raw", &["--workers", "1", "--flow-refine", "none"]);
+    eprintln!(
+        "EPE3D sums over 2 sweeps: served {refined:.3} m, network alone {raw:.3} m, zero flow {zero:.3} m"
+    );
     assert!(
-        model < 0.4 * zero,
-        "EPE3D of the served network {model:.3} m against zero flow's {zero:.3} m (sums of 2)"
+        raw < 0.4 * zero,
+        "EPE3D of the network alone {raw:.3} m against zero flow's {zero:.3} m (sums of 2)"
+    );
+    assert!(
+        refined < 0.9 * raw,
+        "EPE3D served with the patch refinement {refined:.3} m against the network alone's {raw:.3} m"
     );
 }
 

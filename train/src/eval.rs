@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use rcp_geom::{IcpParams, KnnIndex, icp};
+use rcp_geom::{IcpParams, KnnIndex, PatchRefineParams, icp, refine_flow_by_patches};
 use rcp_model::{Mode, SceneFlowNet};
 use serde::Serialize;
 
@@ -82,6 +82,9 @@ pub struct EvalOptions {
     pub batch_stats: bool,
     pub points: usize,
     pub icp: IcpParams,
+    /// Also score the network's flow refined patch by patch onto the target (piecewise-rigid,
+    /// what rcpd serves by default); pictures and PLY then show the refined flow.
+    pub refine: Option<PatchRefineParams>,
     pub pictures: Option<PathBuf>,
     pub ply: Option<PathBuf>,
 }
@@ -91,11 +94,14 @@ pub struct EvalOptions {
 pub struct PairResult {
     pub name: String,
     pub model: FlowMetrics,
+    /// The network's flow after the patch refinement, when evaluated.
+    pub refined: Option<FlowMetrics>,
     pub zero: FlowMetrics,
     pub nearest: FlowMetrics,
     pub icp: FlowMetrics,
     pub model_seconds: f64,
     pub icp_seconds: f64,
+    pub refine_seconds: f64,
 }
 
 /// Means over the pairs.
@@ -105,11 +111,13 @@ pub struct EvalSummary {
     pub points: usize,
     pub iterations: usize,
     pub model: FlowMetrics,
+    pub refined: Option<FlowMetrics>,
     pub zero: FlowMetrics,
     pub nearest: FlowMetrics,
     pub icp: FlowMetrics,
     pub mean_model_seconds: f64,
     pub mean_icp_seconds: f64,
+    pub mean_refine_seconds: f64,
 }
 
 fn to_tensor(points: &[[f32; 3]]) -> Result<Tensor, TrainError> {
@@ -120,16 +128,12 @@ fn to_tensor(points: &[[f32; 3]]) -> Result<Tensor, TrainError> {
 /// Final flow of the network at `iterations`.
 pub fn predict(
     net: &SceneFlowNet,
-    pair: &Pair,
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
     iterations: usize,
     mode: Mode,
 ) -> Result<Vec<[f32; 3]>, TrainError> {
-    let preds = net.forward(
-        &to_tensor(&pair.src)?,
-        &to_tensor(&pair.tgt)?,
-        iterations,
-        mode,
-    )?;
+    let preds = net.forward(&to_tensor(src)?, &to_tensor(tgt)?, iterations, mode)?;
     let preds: Vec<Tensor> = preds.into_iter().map(|t| t.detach()).collect();
     let last = preds
         .last()
@@ -188,12 +192,23 @@ pub fn evaluate_pair(
     } else {
         Mode::Eval
     };
-    let flow = predict(net, pair, opts.iterations, mode)?;
+    let flow = predict(net, &pair.src, &pair.tgt, opts.iterations, mode)?;
     let model_seconds = t0.elapsed().as_secs_f64();
+    let t_refine = Instant::now();
+    let refined = match &opts.refine {
+        Some(p) => Some(
+            refine_flow_by_patches(&pair.src, &pair.tgt, &flow, p)
+                .map_err(|e| TrainError::Config(format!("patch refinement: {e}")))?,
+        ),
+        None => None,
+    };
+    let refine_seconds = t_refine.elapsed().as_secs_f64();
+    let model = flow_metrics(&flow, &pair.gt);
+    let refined_metrics = refined.as_ref().map(|f| flow_metrics(f, &pair.gt));
+    let flow = refined.unwrap_or(flow);
     let t1 = Instant::now();
     let icp = icp_flow(pair, &opts.icp);
     let icp_seconds = t1.elapsed().as_secs_f64();
-    let model = flow_metrics(&flow, &pair.gt);
     let zero = flow_metrics(&vec![[0.0; 3]; pair.src.len()], &pair.gt);
     let nearest = flow_metrics(&nearest_flow(pair), &pair.gt);
     let icp = flow_metrics(&icp, &pair.gt);
@@ -208,10 +223,15 @@ pub fn evaluate_pair(
             .collect();
         if let Some(dir) = &opts.pictures {
             let title = format!(
-                "{name}: {} points, {} iterations, EPE3D {:.3} m (ICP {:.3}, nearest {:.3}, zero {:.3})",
+                "{name}: {} points, {} iterations{}, EPE3D {:.3} m (ICP {:.3}, nearest {:.3}, zero {:.3})",
                 pair.src.len(),
                 opts.iterations,
-                model.epe3d,
+                if refined_metrics.is_some() {
+                    " + patches"
+                } else {
+                    ""
+                },
+                refined_metrics.unwrap_or(model).epe3d,
                 icp.epe3d,
                 nearest.epe3d,
                 zero.epe3d
@@ -235,11 +255,13 @@ pub fn evaluate_pair(
     Ok(PairResult {
         name: name.to_string(),
         model,
+        refined: refined_metrics,
         zero,
         nearest,
         icp,
         model_seconds,
         icp_seconds,
+        refine_seconds,
     })
 }
 
@@ -258,16 +280,28 @@ pub fn summarize(results: &[PairResult], opts: &EvalOptions) -> EvalSummary {
         acc[3].add(&r.icp);
     }
     let n = results.len().max(1) as f64;
+    let refined = results
+        .iter()
+        .map(|r| r.refined)
+        .collect::<Option<Vec<FlowMetrics>>>()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            let mut m = MetricsMean::default();
+            v.iter().for_each(|x| m.add(x));
+            m.mean()
+        });
     EvalSummary {
         count: results.len(),
         points: opts.points,
         iterations: opts.iterations,
         model: acc[0].mean(),
+        refined,
         zero: acc[1].mean(),
         nearest: acc[2].mean(),
         icp: acc[3].mean(),
         mean_model_seconds: results.iter().map(|r| r.model_seconds).sum::<f64>() / n,
         mean_icp_seconds: results.iter().map(|r| r.icp_seconds).sum::<f64>() / n,
+        mean_refine_seconds: results.iter().map(|r| r.refine_seconds).sum::<f64>() / n,
     }
 }
 
@@ -277,12 +311,16 @@ pub fn table(title: &str, s: &EvalSummary) -> String {
         "{title} ({} pairs, {} points per cloud, {} iterations)\n\n| method | EPE3D (m) | Acc3DS | Acc3DR | Outliers3D |\n|---|---|---|---|---|\n",
         s.count, s.points, s.iterations
     );
-    for (name, m) in [
-        ("RCP (this model)", &s.model),
+    let refined = s
+        .refined
+        .iter()
+        .map(|m| ("RCP + rigid patches (served)", m));
+    for (name, m) in refined.chain([
+        ("RCP network alone", &s.model),
         ("rigid ICP", &s.icp),
         ("nearest neighbour", &s.nearest),
         ("zero flow", &s.zero),
-    ] {
+    ]) {
         out.push_str(&format!(
             "| {name} | {:.4} | {:.4} | {:.4} | {:.4} |\n",
             m.epe3d, m.acc3ds, m.acc3dr, m.outliers3d
@@ -361,17 +399,20 @@ mod tests {
         let r = PairResult {
             name: "a".into(),
             model: m,
+            refined: Some(m),
             zero: m,
             nearest: m,
             icp: m,
             model_seconds: 1.0,
             icp_seconds: 0.5,
+            refine_seconds: 0.1,
         };
         let opts = EvalOptions {
             iterations: 7,
             batch_stats: false,
             points: 8192,
             icp: IcpParams::default(),
+            refine: Some(PatchRefineParams::default()),
             pictures: None,
             ply: None,
         };
@@ -379,7 +420,13 @@ mod tests {
         assert_eq!(s.count, 2);
         assert_eq!(s.mean_model_seconds, 1.0);
         let t = table("x", &s);
-        for name in ["RCP", "rigid ICP", "nearest neighbour", "zero flow"] {
+        for name in [
+            "rigid patches",
+            "network alone",
+            "rigid ICP",
+            "nearest neighbour",
+            "zero flow",
+        ] {
             assert!(t.contains(name), "{t}");
         }
     }

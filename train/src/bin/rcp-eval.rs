@@ -12,7 +12,7 @@ use anyhow::{Context, bail};
 use candle_core::DType;
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use rcp_geom::IcpParams;
+use rcp_geom::{IcpParams, PatchRefineParams};
 use rcp_pose::eval::EvalPoseArgs;
 use rcp_train::data::SimKind;
 use rcp_train::eval::{
@@ -76,6 +76,22 @@ struct Args {
     /// Pairs farther apart than this are ignored by the ICP baseline (metres; default all).
     #[arg(long)]
     icp_max_distance: Option<f32>,
+    /// Patches of the piecewise-rigid refinement that rcpd runs after the network (scored as a
+    /// row of its own; 0: the network alone).
+    #[arg(long, default_value_t = PatchRefineParams::default().patches)]
+    refine_patches: usize,
+    /// Points per refinement patch.
+    #[arg(long, default_value_t = PatchRefineParams::default().patch_points)]
+    refine_patch_points: usize,
+    /// ICP alternations per refinement patch.
+    #[arg(long, default_value_t = PatchRefineParams::default().iterations)]
+    refine_iterations: usize,
+    /// Share of each patch's nearest matches that refinement fits.
+    #[arg(long, default_value_t = PatchRefineParams::default().keep)]
+    refine_keep: f64,
+    /// Refinement rounds.
+    #[arg(long, default_value_t = PatchRefineParams::default().passes)]
+    refine_passes: usize,
     #[arg(long)]
     json: Option<PathBuf>,
     /// Batch norms use each cloud's own statistics instead of the running ones (the default
@@ -221,6 +237,14 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
         batch_stats,
         points: a.points,
         icp,
+        refine: (a.refine_patches > 0).then(|| PatchRefineParams {
+            patches: a.refine_patches,
+            patch_points: a.refine_patch_points,
+            iterations: a.refine_iterations,
+            keep: a.refine_keep,
+            passes: a.refine_passes,
+            ..PatchRefineParams::default()
+        }),
         pictures: a.pictures.clone(),
         ply: a.ply.clone(),
     };
@@ -260,8 +284,9 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
     };
     println!("{}", table(&title, &summary));
     println!(
-        "mean seconds per pair: network {:.2}, ICP {:.2}; weights {}",
+        "mean seconds per pair: network {:.2}, patch refinement {:.2}, ICP {:.2}; weights {}",
         summary.mean_model_seconds,
+        summary.mean_refine_seconds,
         summary.mean_icp_seconds,
         weights.display()
     );
