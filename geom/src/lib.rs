@@ -8,6 +8,7 @@
 mod icp;
 mod kabsch;
 mod neighbours;
+mod plane;
 mod refine;
 mod sampling;
 mod transform;
@@ -19,7 +20,8 @@ pub use neighbours::{
     GridIndex, InverseDistance, KnnIndex, NearestNeighbours, clamp_to_radius, interpolate,
     knn_brute_force, prefix, three_nn_weights, three_nn_weights_with,
 };
-pub use refine::{PatchRefineParams, refine_flow_by_patches};
+pub use plane::{normals, point_to_plane_step};
+pub use refine::{IcpTarget, PatchRefineParams, refine_flow_by_patches, trimmed_icp};
 pub use sampling::{canonical_start, farthest_point_sampling, gather_points};
 pub use transform::RigidTransform;
 

@@ -10,8 +10,8 @@
 use rayon::prelude::*;
 
 use crate::{
-    GeomError, KnnIndex, RigidTransform, canonical_start, farthest_point_sampling, gather_points,
-    kabsch, three_nn_weights,
+    GeomError, GridIndex, KnnIndex, RigidTransform, canonical_start, farthest_point_sampling,
+    gather_points, kabsch, normals, point_to_plane_step, three_nn_weights,
 };
 
 /// Settings of [`refine_flow_by_patches`].
@@ -33,7 +33,16 @@ pub struct PatchRefineParams {
     /// seed distance over (this floor + the moved point's distance to the target), in metres:
     /// the patch that lands the point on the target wins at an object's border.
     pub residual_floor: f32,
+    /// Fit each alternation along the target's normals (point-to-plane) instead of onto the
+    /// matched points (Kabsch).
+    pub point_to_plane: bool,
+    /// From the second pass on, each patch also tries the best placed of its own and its
+    /// this many nearest patches' motions of the last pass (0: its own flow only).
+    pub borrow_from: usize,
 }
+
+/// Neighbours of the target normals' covariance.
+const NORMAL_NEIGHBOURS: usize = 10;
 
 impl Default for PatchRefineParams {
     fn default() -> Self {
@@ -41,9 +50,11 @@ impl Default for PatchRefineParams {
             patches: 256,
             patch_points: 256,
             iterations: 5,
-            keep: 0.8,
-            passes: 2,
+            keep: 0.9,
+            passes: 3,
             residual_floor: 0.01,
+            point_to_plane: true,
+            borrow_from: 8,
         }
     }
 }
@@ -84,37 +95,104 @@ fn distances(points: &[[f32; 3]], tgt: &KnnIndex) -> Vec<f32> {
     points.iter().map(|p| tgt.nearest(*p).1.sqrt()).collect()
 }
 
-/// One patch: its refined motion, or None where refinement did not bring it closer to the
-/// target than the flow it started from.
-fn refine_patch(
-    a: &[[f32; 3]],
-    b: &[[f32; 3]],
-    tgt: &[[f32; 3]],
-    index: &KnnIndex,
-    params: &PatchRefineParams,
-) -> Option<RigidTransform> {
-    let start_cost = trimmed_mean(&mut distances(b, index), params.keep);
-    let mut current = kabsch(a, b, None).ok()?;
-    let mut order: Vec<usize> = Vec::with_capacity(a.len());
-    for _ in 0..params.iterations {
-        let moved = current.apply_all(a);
-        let matches: Vec<(u32, f32)> = moved.iter().map(|p| index.nearest(*p)).collect();
+/// The target of a trimmed ICP: its points, their index and, for point-to-plane fits, their
+/// normals.
+pub struct IcpTarget<'a> {
+    pub points: &'a [[f32; 3]],
+    pub index: KnnIndex,
+    pub normals: Option<Vec<[f32; 3]>>,
+}
+
+impl<'a> IcpTarget<'a> {
+    /// Indexes `points`; with `point_to_plane` also estimates their normals.
+    pub fn new(points: &'a [[f32; 3]], point_to_plane: bool) -> Self {
+        Self {
+            points,
+            index: KnnIndex::new(points),
+            normals: point_to_plane
+                .then(|| normals(points, &GridIndex::new(points), NORMAL_NEIGHBOURS)),
+        }
+    }
+
+    /// Mean distance of the nearest `keep` share of `moved` to the target.
+    pub fn trimmed_cost(&self, moved: &[[f32; 3]], keep: f64) -> f32 {
+        trimmed_mean(&mut distances(moved, &self.index), keep)
+    }
+}
+
+/// Trimmed ICP of the rigid body `src` onto `target` from `start`: each of `iterations`
+/// alternations matches every moved point to its nearest target point and fits the nearest
+/// `keep` share of the matches, along the target's normals when it has them (point-to-plane)
+/// or onto the matched points (Kabsch). Stops early where a fit is degenerate.
+pub fn trimmed_icp(
+    src: &[[f32; 3]],
+    target: &IcpTarget,
+    start: RigidTransform,
+    iterations: usize,
+    keep: f64,
+) -> RigidTransform {
+    let mut current = start;
+    let mut order: Vec<usize> = Vec::with_capacity(src.len());
+    for _ in 0..iterations {
+        let moved = current.apply_all(src);
+        let matches: Vec<(u32, f32)> = moved.iter().map(|p| target.index.nearest(*p)).collect();
         order.clear();
-        order.extend(0..a.len());
+        order.extend(0..src.len());
         order.sort_by(|&i, &j| matches[i].1.total_cmp(&matches[j].1));
-        let n = ((a.len() as f64 * params.keep).ceil() as usize).clamp(3, a.len());
-        let from: Vec<[f32; 3]> = order[..n].iter().map(|&i| moved[i]).collect();
-        let to: Vec<[f32; 3]> = order[..n]
+        let n = ((src.len() as f64 * keep).ceil() as usize).clamp(3.min(src.len()), src.len());
+        let kept = &order[..n];
+        let from: Vec<[f32; 3]> = kept.iter().map(|&i| moved[i]).collect();
+        let to: Vec<[f32; 3]> = kept
             .iter()
-            .map(|&i| tgt[matches[i].0 as usize])
+            .map(|&i| target.points[matches[i].0 as usize])
             .collect();
-        let Ok(update) = kabsch(&from, &to, None) else {
+        let update = match &target.normals {
+            Some(nrm) => {
+                let n_to: Vec<[f32; 3]> =
+                    kept.iter().map(|&i| nrm[matches[i].0 as usize]).collect();
+                point_to_plane_step(&from, &to, &n_to, &vec![1.0; n])
+            }
+            None => kabsch(&from, &to, None).ok(),
+        };
+        let Some(update) = update else {
             break;
         };
         current = update.compose(&current);
     }
-    let cost = trimmed_mean(&mut distances(&current.apply_all(a), index), params.keep);
-    (cost < start_cost).then_some(current)
+    current
+}
+
+/// One patch (`a` moved to `b` by the flow): its refined motion, or None where refinement did
+/// not bring it closer to the target than the flow it started from. Besides the motion that
+/// explains its flow, the patch also tries the best placed of `borrowed` (its neighbours'
+/// motions from the last pass), so that a motion found on one part of an object can spread
+/// to the parts where the flow was too far off.
+fn refine_patch(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    borrowed: &[RigidTransform],
+    target: &IcpTarget,
+    params: &PatchRefineParams,
+) -> Option<RigidTransform> {
+    let placed = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(a), params.keep);
+    let mut starts: Vec<RigidTransform> = kabsch(a, b, None).ok().into_iter().collect();
+    if let Some(best) = borrowed
+        .iter()
+        .map(|t| (t, placed(t)))
+        .min_by(|x, y| x.1.total_cmp(&y.1))
+    {
+        starts.push(*best.0);
+    }
+    let mut best: Option<(RigidTransform, f32)> = None;
+    for start in starts {
+        let refined = trimmed_icp(a, target, start, params.iterations, params.keep);
+        let cost = placed(&refined);
+        if best.is_none_or(|(_, c)| cost < c) {
+            best = Some((refined, cost));
+        }
+    }
+    let (refined, cost) = best?;
+    (cost < target.trimmed_cost(b, params.keep)).then_some(refined)
 }
 
 /// `flow` (one vector per `src` point) refined patch by patch against `tgt` (see the module
@@ -144,17 +222,23 @@ pub fn refine_flow_by_patches(
     let seeds = gather_points(src, &seeds_idx);
     let k = params.patch_points.min(src.len());
     let (patch_idx, _) = KnnIndex::new(src).knn(&seeds, k);
-    let (near, w) = three_nn_weights(&KnnIndex::new(&seeds), src);
+    let seed_index = KnnIndex::new(&seeds);
+    let (near, w) = three_nn_weights(&seed_index, src);
+    let adjacent = (params.borrow_from + 1).min(seeds.len());
+    let (neighbours, _) = seed_index.knn(&seeds, adjacent);
     let patches = Patches {
         members: &patch_idx,
         size: k,
         near: &near,
         weights: &w,
-        tgt_index: KnnIndex::new(tgt),
+        neighbours: &neighbours,
+        adjacent,
     };
+    let target = IcpTarget::new(tgt, params.point_to_plane);
     let mut flow = flow.to_vec();
+    let mut motions = vec![None; seeds.len()];
     for _ in 0..params.passes {
-        flow = refine_pass(src, tgt, &flow, &patches, params);
+        (flow, motions) = refine_pass(src, &target, &flow, &motions, &patches, params);
     }
     Ok(flow)
 }
@@ -164,37 +248,45 @@ struct Patches<'a> {
     /// `size` source indices per patch.
     members: &'a [u32],
     size: usize,
+    /// Each seed's `adjacent` nearest seeds (itself first).
+    neighbours: &'a [u32],
+    adjacent: usize,
     /// Each source point's 3 nearest seeds and their inverse-distance weights.
     near: &'a [u32],
     weights: &'a [f32],
-    tgt_index: KnnIndex,
 }
 
 /// One round of [`refine_flow_by_patches`].
 fn refine_pass(
     src: &[[f32; 3]],
-    tgt: &[[f32; 3]],
+    target: &IcpTarget,
     flow: &[[f32; 3]],
+    previous: &[Option<RigidTransform>],
     patches: &Patches,
     params: &PatchRefineParams,
-) -> Vec<[f32; 3]> {
+) -> (Vec<[f32; 3]>, Vec<Option<RigidTransform>>) {
     let moved: Vec<[f32; 3]> = src
         .iter()
         .zip(flow)
         .map(|(p, f)| [p[0] + f[0], p[1] + f[1], p[2] + f[2]])
         .collect();
-    let tgt_index = &patches.tgt_index;
     let (near, w) = (patches.near, patches.weights);
     let motions: Vec<Option<RigidTransform>> = patches
         .members
         .par_chunks(patches.size)
-        .map(|members| {
+        .zip(patches.neighbours.par_chunks(patches.adjacent))
+        .map(|(members, adjacent)| {
             let a: Vec<[f32; 3]> = members.iter().map(|&i| src[i as usize]).collect();
             let b: Vec<[f32; 3]> = members.iter().map(|&i| moved[i as usize]).collect();
-            refine_patch(&a, &b, tgt, tgt_index, params)
+            let borrowed: Vec<RigidTransform> = adjacent
+                .iter()
+                .filter_map(|&j| previous[j as usize])
+                .collect();
+            refine_patch(&a, &b, &borrowed, target, params)
         })
         .collect();
-    src.iter()
+    let flow = src
+        .iter()
         .enumerate()
         .map(|(i, p)| {
             let mut out = [0.0f32; 3];
@@ -204,7 +296,7 @@ fn refine_pass(
                     Some(t) => t.apply(*p),
                     None => moved[i],
                 };
-                let wj = wj / (tgt_index.nearest(q).1.sqrt() + params.residual_floor);
+                let wj = wj / (target.index.nearest(q).1.sqrt() + params.residual_floor);
                 total += wj;
                 for d in 0..3 {
                     out[d] += wj * (q[d] - p[d]);
@@ -212,7 +304,8 @@ fn refine_pass(
             }
             out.map(|v| v / total.max(1e-12))
         })
-        .collect()
+        .collect();
+    (flow, motions)
 }
 
 #[cfg(test)]
@@ -281,15 +374,21 @@ mod tests {
                 f
             })
             .collect();
-        let params = PatchRefineParams {
-            patches: 64,
-            ..Default::default()
-        };
-        let refined = refine_flow_by_patches(&src, &tgt, &noisy, &params).unwrap();
-        let before = epe(&noisy, &gt);
-        let after = epe(&refined, &gt);
-        assert!(before > 0.05, "noise too small to test: {before}");
-        assert!(after < 0.25 * before, "EPE {before} -> {after}");
+        for point_to_plane in [true, false] {
+            let params = PatchRefineParams {
+                patches: 64,
+                point_to_plane,
+                ..Default::default()
+            };
+            let refined = refine_flow_by_patches(&src, &tgt, &noisy, &params).unwrap();
+            let before = epe(&noisy, &gt);
+            let after = epe(&refined, &gt);
+            assert!(before > 0.05, "noise too small to test: {before}");
+            assert!(
+                after < 0.25 * before,
+                "point to plane {point_to_plane}: EPE {before} -> {after}"
+            );
+        }
     }
 
     #[test]

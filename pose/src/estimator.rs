@@ -4,7 +4,9 @@ use crate::net::{PoseConfig, RcpPoseNet};
 use crate::weights::{PoseError, read_file, read_pose_weights};
 use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 use rcp_geom::RigidTransform;
+use rcp_geom::nalgebra::{UnitQuaternion, Vector3};
 use rcp_model::Mode;
 use std::path::Path;
 
@@ -150,7 +152,83 @@ pub fn refine_with_icp(
         .map_err(|e| PoseError::Input(format!("ICP refinement: {e}")))
 }
 
+/// Alternations of each start of [`refine_with_plane_icp`].
+pub const PLANE_ICP_ITERATIONS: usize = 30;
+
+/// Angles (degrees) by which [`refine_with_plane_icp`] also turns its start, about each axis
+/// through the source's centroid, both ways. Measured on 30 selection pairs (seed 3000000,
+/// shipped weights, 7 iterations), mean Error(R): no restarts 11.6 deg, 30 5.5, 40 2.4, 45 2.5,
+/// 30 and 45 2.07; with 80 added the trimmed cost picks wrong, often symmetric, alignments
+/// (40 and 80: 19.6).
+pub const RESTART_ANGLES_DEG: [f64; 2] = [30.0, 45.0];
+
+/// Trimmed point-to-plane ICP from the network's pose, with restarts around it.
+///
+/// Each alternation of `rcp_geom::trimmed_icp` fits the nearest [`crate::net::ALIGNMENT_KEEP`]
+/// share of the matches along the target's normals, so the part of the source the target
+/// lacks (the protocol keeps 70 % of each cloud) does not pull the pose, and the clouds can
+/// slide along their surfaces. It runs from `start` and from `start` turned by each of
+/// [`RESTART_ANGLES_DEG`] about each axis (12 more starts, in parallel) and answers with the
+/// pose of the lowest trimmed alignment cost, `start` itself included.
+pub fn refine_with_plane_icp(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    start: &RigidTransform,
+) -> Result<RigidTransform, PoseError> {
+    if src.len() < 3 || tgt.len() < 3 {
+        return Err(PoseError::Input(format!(
+            "plane ICP refinement needs 3 points per cloud, got {} and {}",
+            src.len(),
+            tgt.len()
+        )));
+    }
+    let keep = crate::net::ALIGNMENT_KEEP;
+    let target = rcp_geom::IcpTarget::new(tgt, true);
+    let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(src), keep);
+    let centroid = src
+        .iter()
+        .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .sum::<Vector3<f64>>()
+        / src.len() as f64;
+    let mut starts = vec![*start];
+    for angle in RESTART_ANGLES_DEG {
+        for axis in [Vector3::x(), Vector3::y(), Vector3::z()] {
+            for sign in [-1.0, 1.0] {
+                let turn = UnitQuaternion::from_scaled_axis(axis * (sign * angle.to_radians()));
+                // the source turned about its centroid, then moved by the start
+                let about_centroid = RigidTransform::new(turn, centroid - turn * centroid);
+                starts.push(start.compose(&about_centroid));
+            }
+        }
+    }
+    let refined: Vec<(RigidTransform, f32)> = starts
+        .par_iter()
+        .map(|s| {
+            let r = rcp_geom::trimmed_icp(src, &target, *s, PLANE_ICP_ITERATIONS, keep);
+            let c = cost(&r);
+            (r, c)
+        })
+        .collect();
+    let mut best = (*start, cost(start));
+    for (r, c) in refined {
+        if c < best.1 {
+            best = (r, c);
+        }
+    }
+    Ok(best.0)
+}
+
 impl RcpPoseEstimator {
+    /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp`].
+    pub fn pose_refined_by_plane_icp(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+    ) -> Result<RigidTransform, PoseError> {
+        refine_with_plane_icp(src, tgt, &self.pose(src, tgt, iterations)?)
+    }
+
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_icp`].
     pub fn pose_refined_by_icp(
         &self,

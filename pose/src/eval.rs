@@ -97,6 +97,9 @@ pub struct EvalReport {
     /// ICP started from the model's pose (`--refine-icp`); time = model + ICP
     pub refined: Option<Summary>,
     pub mean_refined_ms: Option<f64>,
+    /// what the refined row ran from the model's pose: `icp` or `plane` (trimmed
+    /// point-to-plane ICP)
+    pub refinement: Option<String>,
     /// the model's errors after each iteration (index 0 = initial pose), same forward
     pub per_iteration: Vec<Summary>,
     pub pairs: Vec<PairResult>,
@@ -134,6 +137,9 @@ pub struct EvalOptions {
     /// also ICP started from the model's pose (default ICP parameters otherwise), reported as
     /// its own row
     pub refine_icp: bool,
+    /// the extra row is trimmed point-to-plane ICP from the model's pose
+    /// ([`crate::estimator::refine_with_plane_icp`]) instead
+    pub refine_plane: bool,
     /// the model's Kabsch confidences replaced by the true overlap (a diagnostic ceiling; the
     /// report says so)
     pub oracle_confidence: bool,
@@ -149,7 +155,7 @@ pub fn evaluate_with(
     opts: EvalOptions,
     mut progress: impl FnMut(usize),
 ) -> Result<EvalReport, PoseError> {
-    let refine_icp = opts.refine_icp;
+    let refine_icp = opts.refine_icp || opts.refine_plane;
     if let Some(dir) = pictures {
         std::fs::create_dir_all(dir).map_err(|source| PoseError::Io {
             path: dir.to_path_buf(),
@@ -179,8 +185,12 @@ pub fn evaluate_with(
         let icp_ms = t.elapsed().as_secs_f64() * 1e3;
         let refined = if refine_icp {
             let t = Instant::now();
-            let r = crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &pred)
-                .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
+            let r = if opts.refine_plane {
+                crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &pred)
+            } else {
+                crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &pred)
+            }
+            .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
             Some((
                 pair_errors(&r, &truth),
                 model_ms + t.elapsed().as_secs_f64() * 1e3,
@@ -220,6 +230,7 @@ pub fn evaluate_with(
             .then(|| summarise(&results.iter().filter_map(|r| r.refined).collect::<Vec<_>>())),
         mean_refined_ms: refine_icp
             .then(|| results.iter().filter_map(|r| r.refined_ms).sum::<f64>() / n),
+        refinement: refine_icp.then(|| if opts.refine_plane { "plane" } else { "icp" }.to_string()),
         per_iteration: per_iteration.iter().map(|e| summarise(e)).collect(),
         pairs: results,
     })
@@ -269,7 +280,12 @@ pub fn format_table(r: &EvalReport) -> String {
     out += &row("RCP pose", &r.model, r.mean_model_ms);
     out += &row("ICP (identity start)", &r.icp, r.mean_icp_ms);
     if let (Some(s), Some(ms)) = (&r.refined, r.mean_refined_ms) {
-        out += &row("RCP pose + ICP (ICP from the model's pose)", s, ms);
+        let name = if r.refinement.as_deref() == Some("plane") {
+            "RCP pose + trimmed point-to-plane ICP from it"
+        } else {
+            "RCP pose + ICP (ICP from the model's pose)"
+        };
+        out += &row(name, s, ms);
     }
     out += "\nRCP pose after each iteration (0 = initial pose):\n\n";
     out += "| iteration | Error(R) deg | Error(t) | median Error(R) | median Error(t) |\n|---|---|---|---|---|\n";
@@ -318,8 +334,12 @@ pub struct EvalPoseArgs {
     #[arg(long)]
     pub save_pairs: Option<PathBuf>,
     /// Also run ICP started from the model's pose and report it as an extra row
-    #[arg(long)]
+    #[arg(long, conflicts_with = "refine_plane")]
     pub refine_icp: bool,
+    /// Also run trimmed point-to-plane ICP started from the model's pose (what
+    /// `rcpd --pose-refine plane` serves) and report it as an extra row
+    #[arg(long)]
+    pub refine_plane: bool,
     /// Diagnostic: replace the model's Kabsch confidences by the true overlap of each source
     /// point (needs the pairs' transforms); measures what better confidences would give
     #[arg(long)]
@@ -407,6 +427,7 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
         args.pictures.as_deref(),
         EvalOptions {
             refine_icp: args.refine_icp,
+            refine_plane: args.refine_plane,
             oracle_confidence: args.oracle_confidence,
         },
         |i| bar.set_position(i as u64),
@@ -461,12 +482,14 @@ mod tests {
             None,
             EvalOptions {
                 refine_icp: true,
+                refine_plane: false,
                 oracle_confidence: false,
             },
             |_| {},
         )
         .unwrap();
         assert!(format_table(&rr).contains("RCP pose + ICP"));
+        assert_eq!(rr.refinement.as_deref(), Some("icp"));
         for (p, (_, pair)) in rr.pairs.iter().zip(&back) {
             let start = rcp_geom::RigidTransform::from_matrix(
                 &rcp_geom::nalgebra::Matrix4::from_fn(|i, j| p.model_pose[i][j]),
@@ -477,6 +500,32 @@ mod tests {
             assert_eq!(p.refined, Some(pair_errors(&want, &truth)));
         }
         assert_eq!(rr.refined.unwrap().pairs, 2);
+        // --refine-plane: the extra row is the trimmed point-to-plane refinement
+        let rp = evaluate_with(
+            &est,
+            "seeded",
+            &back,
+            1,
+            None,
+            EvalOptions {
+                refine_plane: true,
+                ..EvalOptions::default()
+            },
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(rp.refinement.as_deref(), Some("plane"));
+        assert!(format_table(&rp).contains("trimmed point-to-plane"));
+        for (p, (_, pair)) in rp.pairs.iter().zip(&back) {
+            let start = rcp_geom::RigidTransform::from_matrix(
+                &rcp_geom::nalgebra::Matrix4::from_fn(|i, j| p.model_pose[i][j]),
+            )
+            .unwrap();
+            let want =
+                crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &start).unwrap();
+            let truth = transform_of(pair).unwrap();
+            assert_eq!(p.refined, Some(pair_errors(&want, &truth)));
+        }
         // --oracle-confidence: said in the report and the title; the poses are those of the
         // estimator's true-overlap path
         let ro = evaluate_with(
@@ -487,6 +536,7 @@ mod tests {
             None,
             EvalOptions {
                 refine_icp: false,
+                refine_plane: false,
                 oracle_confidence: true,
             },
             |_| {},

@@ -16,7 +16,6 @@ pub mod net;
 pub mod optim;
 pub mod overlap;
 pub mod pictures;
-pub mod plane;
 pub mod train;
 pub mod weights;
 

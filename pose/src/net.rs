@@ -62,7 +62,7 @@ pub struct PoseConfig {
     /// (see [`crate::overlap`]); the learnt confidences alone did not pick it up (session 6).
     pub distance_kernel: f32,
     /// The auxiliary pose fits the auxiliary flows point-to-plane (one Gauss-Newton step from
-    /// the current pose along the target's normals, [`crate::plane`]) instead of
+    /// the current pose along the target's normals, [`rcp_geom::point_to_plane_step`]) instead of
     /// point-to-point. The Kabsch fit stays in the graph: its gradient passes to the
     /// confidences and flows, its value is replaced (a straight-through estimate). Off for
     /// weights without the key.
@@ -433,7 +433,7 @@ impl RcpPoseNet {
         let target_normals = self
             .cfg
             .point_to_plane
-            .then(|| crate::plane::normals(&tp.levels.p1, &target_index, NORMAL_NEIGHBOURS));
+            .then(|| rcp_geom::normals(&tp.levels.p1, &target_index, NORMAL_NEIGHBOURS));
         let run = Run {
             source: &sp,
             target: &tp,
@@ -588,7 +588,7 @@ impl RcpPoseNet {
         let (nearest, _) = r.target_index.knn(&q, 1);
         let n: Vec<[f32; 3]> = nearest.iter().map(|&j| normals[j as usize]).collect();
         let weights: Vec<f32> = w.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-        let Some(step) = crate::plane::point_to_plane_step(warped, &q, &n, &weights) else {
+        let Some(step) = rcp_geom::point_to_plane_step(warped, &q, &n, &weights) else {
             return Ok(z);
         };
         let plane = step.compose(&current.to_rigid()?);

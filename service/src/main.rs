@@ -46,8 +46,10 @@ struct Args {
     #[arg(long, value_enum, default_value_t = FlowRefine::Patches)]
     flow_refine: FlowRefine,
     /// What follows the registration network for `pose` requests with `--estimator rcp`:
-    /// `icp` refines its pose with point-to-point ICP started there, `none` returns it as is.
-    #[arg(long, value_enum, default_value_t = PoseRefine::None)]
+    /// `plane` runs trimmed point-to-plane ICP from its pose and from 12 turns of it and keeps
+    /// the best-aligned result; `icp` refines it with plain point-to-point ICP; `none` returns
+    /// it as is.
+    #[arg(long, value_enum, default_value_t = PoseRefine::Plane)]
     pose_refine: PoseRefine,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned

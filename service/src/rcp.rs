@@ -164,6 +164,10 @@ impl Estimator for RcpEstimator {
         let iterations_net = iterations as usize;
         let (pose, model) = timed(|| match self.pose_refine {
             PoseRefine::None => self.pose.pose(source, target, iterations_net),
+            PoseRefine::Plane => {
+                self.pose
+                    .pose_refined_by_plane_icp(source, target, iterations_net)
+            }
             PoseRefine::Icp => self
                 .pose
                 .pose_refined_by_icp(source, target, iterations_net),

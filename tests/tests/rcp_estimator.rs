@@ -5,6 +5,8 @@
 use std::time::Duration;
 
 use rcp_client::{Client, ClientError};
+use rcp_geom::RigidTransform;
+use rcp_geom::nalgebra::Matrix4;
 use rcp_proto::ErrorCode;
 use rcp_tests::*;
 
@@ -179,5 +181,42 @@ fn pose_refine_icp_lands_on_the_true_motion_of_an_exact_copy() {
     assert!(
         rot < 0.05 && trans < 1e-3,
         "refined pose off by {rot} deg, {trans} m"
+    );
+}
+
+/// Rotation errors (degrees) of the poses an rcpd started with `args` serves for simulated
+/// ModelNet40-like validation pairs (partial crops, noise, rotations up to 45 deg per axis).
+fn served_pose_errors(name: &str, args: &[&str], seeds: &[u64]) -> Vec<f64> {
+    let service = unique_service(name);
+    let _daemon = Daemon::start(&service, args);
+    let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
+    seeds
+        .iter()
+        .map(|&seed| {
+            let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, seed);
+            let m = pair.transform.expect("simulated pairs know their motion");
+            let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
+            let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
+            pose_error(&pose.transform, &truth).0
+        })
+        .collect()
+}
+
+/// The default `--pose-refine plane` (trimmed point-to-plane ICP from the network's pose and
+/// turns of it) lands closer to the true rotation than the network alone on partial pairs.
+#[test]
+fn the_default_plane_refinement_beats_the_pose_network_alone() {
+    let seeds = [3_000_000u64, 3_000_003, 3_000_005, 3_000_007];
+    let refined = served_pose_errors("pose-plane", &["--workers", "1"], &seeds);
+    let raw = served_pose_errors(
+        "pose-raw",
+        &["--workers", "1", "--pose-refine", "none"],
+        &seeds,
+    );
+    eprintln!("rotation errors (deg): served {refined:.2?}, network alone {raw:.2?}");
+    let (r, n) = (refined.iter().sum::<f64>(), raw.iter().sum::<f64>());
+    assert!(
+        r < 0.5 * n,
+        "summed rotation error served {r:.2} deg against the network alone's {n:.2} deg"
     );
 }

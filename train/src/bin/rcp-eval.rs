@@ -19,6 +19,19 @@ use rcp_train::eval::{
     EvalOptions, EvalSource, default_weights, ensure_dir, evaluate_pair, summarize, table,
 };
 
+/// Seeded Gaussian noise of standard deviation `sigma` on every coordinate.
+fn add_noise(points: &mut [[f32; 3]], sigma: f32, seed: u64) {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x007a_26e7);
+    let normal = Normal::new(0.0, sigma).expect("a positive standard deviation");
+    for p in points {
+        for v in p {
+            *v += normal.sample(&mut rng);
+        }
+    }
+}
+
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -92,6 +105,17 @@ struct Args {
     /// Refinement rounds.
     #[arg(long, default_value_t = PatchRefineParams::default().passes)]
     refine_passes: usize,
+    /// Robustness check: add Gaussian noise of this standard deviation (metres, seeded) to every
+    /// target point, so that no target point is an exact moved copy of a source point (the
+    /// HPLFlowNet convention draws both clouds from the same surface samples).
+    #[arg(long, default_value_t = 0.0)]
+    target_noise: f32,
+    /// Refinement patches fit point-to-plane (`true`) or point-to-point (`false`).
+    #[arg(long, default_value_t = PatchRefineParams::default().point_to_plane, action = clap::ArgAction::Set)]
+    refine_point_to_plane: bool,
+    /// Refinement patches also try their this many nearest patches' motions.
+    #[arg(long, default_value_t = PatchRefineParams::default().borrow_from)]
+    refine_borrow_from: usize,
     #[arg(long)]
     json: Option<PathBuf>,
     /// Batch norms use each cloud's own statistics instead of the running ones (the default
@@ -228,6 +252,12 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
             "running estimates"
         }
     );
+    if !(a.target_noise >= 0.0 && a.target_noise.is_finite()) {
+        bail!(
+            "--target-noise {} is not a finite, non-negative distance",
+            a.target_noise
+        );
+    }
     let mut icp = IcpParams::default();
     if let Some(d) = a.icp_max_distance {
         icp.max_correspondence_distance = d;
@@ -243,6 +273,8 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
             iterations: a.refine_iterations,
             keep: a.refine_keep,
             passes: a.refine_passes,
+            point_to_plane: a.refine_point_to_plane,
+            borrow_from: a.refine_borrow_from,
             ..PatchRefineParams::default()
         }),
         pictures: a.pictures.clone(),
@@ -257,7 +289,10 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
     )?);
     let mut results = Vec::with_capacity(source.len());
     for i in 0..source.len() {
-        let (name, pair) = source.pair(i, a.points)?;
+        let (name, mut pair) = source.pair(i, a.points)?;
+        if a.target_noise > 0.0 {
+            add_noise(&mut pair.tgt, a.target_noise, i as u64);
+        }
         let r = evaluate_pair(&net, &name, &pair, &opts)
             .with_context(|| format!("evaluating {name}"))?;
         bar.set_message(format!(

@@ -1,14 +1,15 @@
-//! A point-to-plane step for the auxiliary pose.
+//! Surface normals and a point-to-plane step: the registration network's auxiliary pose and
+//! the flow's patch refinement both fit correspondences along the target's normals.
 //!
-//! The auxiliary pose of an iteration is a Kabsch fit onto soft closest points: one step of
-//! point-to-point ICP, whose convergence is linear and slow when the clouds must slide along
-//! their surfaces. Measured in session 6 on 20 validation pairs with no rotation (shipped
+//! A Kabsch fit onto closest points is one step of point-to-point ICP, whose convergence is
+//! linear and slow when the clouds must slide along their surfaces. Measured in session 6 on 20 validation pairs with no rotation (shipped
 //! weights, Kabsch confidences set to the true overlap): the translation error only fell from
 //! 0.19 to 0.077 in 7 iterations. Fitting the same correspondences point-to-plane (distance
 //! along the target's normal only) lets the cloud slide, as point-to-plane ICP does.
 
-use rcp_geom::nalgebra::{Matrix3, Matrix6, SymmetricEigen, UnitQuaternion, Vector3, Vector6};
-use rcp_geom::{GridIndex, RigidTransform};
+use nalgebra::{Matrix3, Matrix6, SymmetricEigen, UnitQuaternion, Vector3, Vector6};
+
+use crate::{GridIndex, RigidTransform};
 
 /// Unit normals of `points` from the covariance of their `k` nearest neighbours (the
 /// eigenvector of the smallest eigenvalue; the sign is arbitrary, point-to-plane does not
