@@ -1,11 +1,23 @@
 //! Piecewise-rigid refinement of a scene flow: scenes are made of rigid things, so a flow that
 //! is right to within a few decimetres can be pulled onto the target surface patch by patch.
 //!
-//! The source is covered by patches (the nearest points of farthest-point-sampled seeds). Each
-//! patch starts from the rigid motion that best explains its flow (Kabsch), runs a few trimmed
-//! point-to-point ICP alternations against the whole target, and keeps the result only if it
-//! lies closer to the target than the flow it started from. Every point then moves by its
-//! nearest patches' motions, blended by inverse distance to their seeds.
+//! The source is covered by patches (the nearest points of farthest-point-sampled seeds). In
+//! each pass, each patch starts from the rigid motion that best explains its flow (Kabsch) and
+//! from the best placed of its neighbours' motions of the last pass, runs a few trimmed ICP
+//! alternations against the whole target (point-to-plane by default), and keeps the result
+//! only if it lies closer to the target than the flow it started from. Every point then moves
+//! by its nearest patches' motions, blended by inverse seed distance and by how close each
+//! lands it to the target. After the passes, adjacent patches that move alike are fitted as
+//! one rigid body, whose motion a patch takes where it fits that patch about as well: on a
+//! flat part of an object only the rest of the body says where along the surface it belongs.
+//!
+//! Measured with the shipped flow weights on the validation split (`rcp-eval --sim things|lidar
+//! --count 8 --seed 100 --iters 7`, session 7): things-like EPE3D 0.141 m for the network
+//! alone, 0.060 with these defaults but no body merge, 0.057 with it (0.042 and 0.034 on seed
+//! 200); LiDAR 0.094 alone, 0.004 refined. The HPLFlowNet convention draws both clouds from
+//! the same surface samples, which favours fitting onto points; with 2 cm of independent noise
+//! on the target (`--target-noise 0.02`) refinement still took things-like scenes from 0.146
+//! to 0.087 and LiDAR from 0.097 to 0.042 on 4 pairs.
 
 use rayon::prelude::*;
 
@@ -39,6 +51,9 @@ pub struct PatchRefineParams {
     /// From the second pass on, each patch also tries the best placed of its own and its
     /// this many nearest patches' motions of the last pass (0: its own flow only).
     pub borrow_from: usize,
+    /// After the passes, adjacent patches whose motions differ by less than this (metres, mean
+    /// over a patch) are fitted as one rigid body (0: off).
+    pub merge_distance: f32,
 }
 
 /// Neighbours of the target normals' covariance.
@@ -55,6 +70,7 @@ impl Default for PatchRefineParams {
             residual_floor: 0.01,
             point_to_plane: true,
             borrow_from: 8,
+            merge_distance: 0.1,
         }
     }
 }
@@ -71,6 +87,12 @@ impl PatchRefineParams {
             return Err(GeomError::Degenerate(format!(
                 "patch refinement residual floor {} is not a positive distance",
                 self.residual_floor
+            )));
+        }
+        if !(self.merge_distance >= 0.0 && self.merge_distance.is_finite()) {
+            return Err(GeomError::Degenerate(format!(
+                "patch refinement merge distance {} is not a distance",
+                self.merge_distance
             )));
         }
         if !(self.keep > 0.0 && self.keep <= 1.0) {
@@ -240,7 +262,125 @@ pub fn refine_flow_by_patches(
     for _ in 0..params.passes {
         (flow, motions) = refine_pass(src, &target, &flow, &motions, &patches, params);
     }
+    if params.merge_distance > 0.0 {
+        let moved = moved_by(src, &flow);
+        let merged = consolidate(src, &target, &moved, &motions, &patches, params);
+        flow = blend(src, &target, &moved, &merged, &patches, params);
+    }
     Ok(flow)
+}
+
+/// `src` moved by `flow`.
+fn moved_by(src: &[[f32; 3]], flow: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    src.iter()
+        .zip(flow)
+        .map(|(p, f)| [p[0] + f[0], p[1] + f[1], p[2] + f[2]])
+        .collect()
+}
+
+/// A patch may take its rigid body's motion where that places it at most this much worse
+/// (relative, plus [`MERGE_TOLERANCE_M`]) than its own: on a flat patch every motion sliding
+/// along the plane fits equally well, and only the rest of the body says which is right.
+const MERGE_SLACK: f32 = 0.03;
+const MERGE_TOLERANCE_M: f32 = 0.0005;
+
+/// Disjoint-set root with path halving.
+fn root(parent: &mut [usize], mut i: usize) -> usize {
+    while parent[i] != i {
+        parent[i] = parent[parent[i]];
+        i = parent[i];
+    }
+    i
+}
+
+/// Rigid bodies from the patches: adjacent patches whose motions move the first one's points
+/// to within `merge_distance` of each other (mean) join one body; each body of two or more
+/// patches is fitted as a whole by trimmed ICP from the rigid fit of its current flow, and its
+/// motion replaces a patch's own where it places that patch about as well (see
+/// [`MERGE_SLACK`]).
+fn consolidate(
+    src: &[[f32; 3]],
+    target: &IcpTarget,
+    moved: &[[f32; 3]],
+    motions: &[Option<RigidTransform>],
+    patches: &Patches,
+    params: &PatchRefineParams,
+) -> Vec<Option<RigidTransform>> {
+    let members: Vec<&[u32]> = patches.members.chunks(patches.size).collect();
+    let points = |j: usize, from: &[[f32; 3]]| -> Vec<[f32; 3]> {
+        members[j].iter().map(|&i| from[i as usize]).collect()
+    };
+    // each patch's motion: its refined one, else the rigid fit of the flow it kept
+    let own: Vec<Option<RigidTransform>> = (0..members.len())
+        .into_par_iter()
+        .map(|j| motions[j].or_else(|| kabsch(&points(j, src), &points(j, moved), None).ok()))
+        .collect();
+    let mut parent: Vec<usize> = (0..members.len()).collect();
+    for (j, adjacent) in patches.neighbours.chunks(patches.adjacent).enumerate() {
+        let Some(mj) = own[j] else { continue };
+        let a = points(j, src);
+        for &i in adjacent {
+            let i = i as usize;
+            let Some(mi) = own[i] else { continue };
+            if i == j {
+                continue;
+            }
+            let gap = a
+                .iter()
+                .map(|p| crate::squared_distance(mj.apply(*p), mi.apply(*p)).sqrt())
+                .sum::<f32>()
+                / a.len() as f32;
+            if gap < params.merge_distance {
+                let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
+                parent[ri] = rj;
+            }
+        }
+    }
+    let mut bodies: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+    for j in 0..members.len() {
+        let r = root(&mut parent, j);
+        bodies.entry(r).or_default().push(j);
+    }
+    let mut out: Vec<Option<RigidTransform>> = motions.to_vec();
+    let fitted: Vec<(Vec<usize>, Option<RigidTransform>)> = bodies
+        .into_values()
+        .filter(|b| b.len() > 1)
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .map(|body| {
+            let mut taken = vec![false; src.len()];
+            let mut idx = Vec::new();
+            for &j in &body {
+                for &i in members[j] {
+                    if !std::mem::replace(&mut taken[i as usize], true) {
+                        idx.push(i as usize);
+                    }
+                }
+            }
+            let a: Vec<[f32; 3]> = idx.iter().map(|&i| src[i]).collect();
+            let b: Vec<[f32; 3]> = idx.iter().map(|&i| moved[i]).collect();
+            let motion = kabsch(&a, &b, None)
+                .ok()
+                .map(|start| trimmed_icp(&a, target, start, 2 * params.iterations, params.keep));
+            (body, motion)
+        })
+        .collect();
+    for (body, motion) in fitted {
+        let Some(m) = motion else { continue };
+        for j in body {
+            let a = points(j, src);
+            let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(&a), params.keep);
+            // a patch without a refined motion kept its flow: that is what the body must beat
+            let own_cost = match motions[j] {
+                Some(t) => cost(&t),
+                None => target.trimmed_cost(&points(j, moved), params.keep),
+            };
+            if cost(&m) <= own_cost * (1.0 + MERGE_SLACK) + MERGE_TOLERANCE_M {
+                out[j] = Some(m);
+            }
+        }
+    }
+    out
 }
 
 /// The patch cover of the source, fixed over the passes.
@@ -265,12 +405,7 @@ fn refine_pass(
     patches: &Patches,
     params: &PatchRefineParams,
 ) -> (Vec<[f32; 3]>, Vec<Option<RigidTransform>>) {
-    let moved: Vec<[f32; 3]> = src
-        .iter()
-        .zip(flow)
-        .map(|(p, f)| [p[0] + f[0], p[1] + f[1], p[2] + f[2]])
-        .collect();
-    let (near, w) = (patches.near, patches.weights);
+    let moved = moved_by(src, flow);
     let motions: Vec<Option<RigidTransform>> = patches
         .members
         .par_chunks(patches.size)
@@ -285,8 +420,23 @@ fn refine_pass(
             refine_patch(&a, &b, &borrowed, target, params)
         })
         .collect();
-    let flow = src
-        .iter()
+    let flow = blend(src, target, &moved, &motions, patches, params);
+    (flow, motions)
+}
+
+/// Every point moved by its 3 nearest patches' motions (its current position where a patch
+/// has none), each weighted by inverse seed distance over (floor + the moved point's distance
+/// to the target).
+fn blend(
+    src: &[[f32; 3]],
+    target: &IcpTarget,
+    moved: &[[f32; 3]],
+    motions: &[Option<RigidTransform>],
+    patches: &Patches,
+    params: &PatchRefineParams,
+) -> Vec<[f32; 3]> {
+    let (near, w) = (patches.near, patches.weights);
+    src.iter()
         .enumerate()
         .map(|(i, p)| {
             let mut out = [0.0f32; 3];
@@ -304,8 +454,7 @@ fn refine_pass(
             }
             out.map(|v| v / total.max(1e-12))
         })
-        .collect();
-    (flow, motions)
+        .collect()
 }
 
 #[cfg(test)]
@@ -389,6 +538,76 @@ mod tests {
                 "point to plane {point_to_plane}: EPE {before} -> {after}"
             );
         }
+    }
+
+    /// A floor with a bump on it, one rigid body, and a flow whose floor part slides 5 cm along
+    /// the floor. The target samples the surfaces elsewhere (no exact copies of source points),
+    /// so the floor alone barely says where along it a patch belongs; the bump does.
+    #[test]
+    fn a_slide_along_a_flat_part_is_fixed_by_the_rest_of_the_body() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut scene = |jitter: f32, blob_points: usize| {
+            let mut pts = Vec::new();
+            for i in 0..48 {
+                for j in 0..48 {
+                    let (dx, dz) = if jitter > 0.0 {
+                        (
+                            rng.random_range(-jitter..jitter),
+                            rng.random_range(-jitter..jitter),
+                        )
+                    } else {
+                        (0.0, 0.0)
+                    };
+                    pts.push([i as f32 * 0.1 + dx, 0.0, j as f32 * 0.1 + dz]);
+                }
+            }
+            let floor = pts.len();
+            let (blob, _, _) = two_objects(blob_points);
+            pts.extend(
+                blob[..blob_points]
+                    .iter()
+                    .map(|p| [p[0] + 2.4, p[1] + 1.0, p[2] + 2.4]),
+            );
+            (pts, floor)
+        };
+        let motion = RigidTransform::new(
+            UnitQuaternion::from_euler_angles(0.02, 0.03, -0.01),
+            Vector3::new(0.1, 0.03, -0.05),
+        );
+        let (src, floor) = scene(0.0, 900);
+        let tgt = motion.apply_all(&scene(0.05, 850).0);
+        let gt: Vec<[f32; 3]> = src
+            .iter()
+            .map(|p| {
+                let q = motion.apply(*p);
+                [q[0] - p[0], q[1] - p[1], q[2] - p[2]]
+            })
+            .collect();
+        let slid: Vec<[f32; 3]> = gt
+            .iter()
+            .enumerate()
+            .map(|(i, g)| {
+                if i < floor {
+                    [g[0] + 0.05, g[1], g[2]]
+                } else {
+                    *g
+                }
+            })
+            .collect();
+        let floor_epe = |merge_distance: f32| {
+            let params = PatchRefineParams {
+                patches: 64,
+                merge_distance,
+                ..Default::default()
+            };
+            let refined = refine_flow_by_patches(&src, &tgt, &slid, &params).unwrap();
+            epe(&refined[..floor], &gt[..floor])
+        };
+        let (apart, merged) = (floor_epe(0.0), floor_epe(0.1));
+        assert!(
+            merged < 0.75 * apart,
+            "floor EPE {apart} apart, {merged} merged"
+        );
     }
 
     #[test]

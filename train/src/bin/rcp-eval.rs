@@ -116,6 +116,9 @@ struct Args {
     /// Refinement patches also try their this many nearest patches' motions.
     #[arg(long, default_value_t = PatchRefineParams::default().borrow_from)]
     refine_borrow_from: usize,
+    /// Refinement: fit adjacent patches whose motions agree within this as one body (metres).
+    #[arg(long, default_value_t = PatchRefineParams::default().merge_distance)]
+    refine_merge_distance: f32,
     #[arg(long)]
     json: Option<PathBuf>,
     /// Batch norms use each cloud's own statistics instead of the running ones (the default
@@ -275,6 +278,7 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
             passes: a.refine_passes,
             point_to_plane: a.refine_point_to_plane,
             borrow_from: a.refine_borrow_from,
+            merge_distance: a.refine_merge_distance,
             ..PatchRefineParams::default()
         }),
         pictures: a.pictures.clone(),
