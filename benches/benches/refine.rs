@@ -1,0 +1,95 @@
+//! The geometric refinements rcpd runs after the networks, on what the shipped networks
+//! actually answer (their outputs are computed once, outside the timing):
+//!
+//! - `refine/flow`: `rcp_geom::refine_flow_by_patches` (`rcpd --flow-refine patches`) on a
+//!   things-like scene and a LiDAR sweep, 8192 points per cloud, from the shipped flow network's
+//!   7-iteration flow; its defaults, without the body merge, and point-to-point.
+//! - `refine/pose`: `rcp_pose::estimator::refine_with_plane_icp` (`rcpd --pose-refine plane`,
+//!   13 starts) from the shipped pose network's 7-iteration pose on a 2048-point validation pair.
+//!
+//! `RAYON_NUM_THREADS=1 cargo bench -p rcp-benches --bench refine` (one thread: one rcpd worker)
+
+use std::hint::black_box;
+use std::path::Path;
+
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use rcp_geom::{PatchRefineParams, refine_flow_by_patches};
+use rcp_model::RcpFlowEstimator;
+use rcp_pose::RcpPoseEstimator;
+use rcp_pose::estimator::refine_with_plane_icp;
+use rcp_sim::{SceneKind, ShapeSplit, generate_flow_sample, generate_pose_pair, sample_points};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn weights(name: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../weights")
+        .join(name)
+}
+
+/// 8192 points drawn independently from each cloud, as the evaluation does.
+fn flow_pair(kind: SceneKind, seed: u64) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let s = generate_flow_sample(kind, seed);
+    let draw = |cloud: &[[f32; 3]], seed: u64| -> Vec<[f32; 3]> {
+        sample_points(cloud, 8192, seed)
+            .iter()
+            .map(|&i| cloud[i as usize])
+            .collect()
+    };
+    (draw(&s.pc1, seed), draw(&s.pc2, seed + 1))
+}
+
+fn flow(c: &mut Criterion) {
+    let net = RcpFlowEstimator::from_safetensors(&weights("rcp-flow.safetensors"))
+        .expect("the shipped flow weights");
+    let variants = [
+        ("default", PatchRefineParams::default()),
+        (
+            "no-merge",
+            PatchRefineParams {
+                merge_distance: 0.0,
+                ..Default::default()
+            },
+        ),
+        (
+            "point-to-point",
+            PatchRefineParams {
+                point_to_plane: false,
+                ..Default::default()
+            },
+        ),
+    ];
+    let mut g = c.benchmark_group("refine/flow");
+    g.sample_size(10);
+    for (name, kind) in [("things", SceneKind::Things), ("lidar", SceneKind::Lidar)] {
+        let (src, tgt) = flow_pair(kind, 5);
+        let estimate = net.flow(&src, &tgt, 7).expect("the network's flow");
+        for (variant, params) in &variants {
+            g.bench_with_input(
+                BenchmarkId::new(*variant, format!("{name}-8192")),
+                params,
+                |b, p| b.iter(|| black_box(refine_flow_by_patches(&src, &tgt, &estimate, p))),
+            );
+        }
+    }
+    g.finish();
+}
+
+fn pose(c: &mut Criterion) {
+    let net = RcpPoseEstimator::from_safetensors(&weights("rcp-pose.safetensors"))
+        .expect("the shipped pose weights");
+    let pair = generate_pose_pair(ShapeSplit::Validation, 1_000_000);
+    let start = net
+        .pose(&pair.src, &pair.tgt, 7)
+        .expect("the network's pose");
+    let mut g = c.benchmark_group("refine/pose");
+    g.sample_size(20);
+    g.bench_function("plane-13-starts/2048", |b| {
+        b.iter(|| black_box(refine_with_plane_icp(&pair.src, &pair.tgt, &start)))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, flow, pose);
+criterion_main!(benches);
