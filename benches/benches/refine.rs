@@ -4,8 +4,9 @@
 //! - `refine/flow`: `rcp_geom::refine_flow_by_patches` (`rcpd --flow-refine patches`) on a
 //!   things-like scene and a LiDAR sweep, 8192 points per cloud, from the shipped flow network's
 //!   7-iteration flow; its defaults, without the body merge, and point-to-point.
-//! - `refine/pose`: `rcp_pose::estimator::refine_with_plane_icp` (`rcpd --pose-refine plane`,
-//!   13 starts) from the shipped pose network's 7-iteration pose on a 2048-point validation pair.
+//! - `refine/pose`: `rcp_pose::estimator::refine_with_plane_icp_from` (`rcpd --pose-refine
+//!   plane`: 26 starts) from the shipped pose network's 7-iteration pose and ICP's on a
+//!   2048-point validation pair.
 //!
 //! `RAYON_NUM_THREADS=1 cargo bench -p rcp-benches --bench refine` (one thread: one rcpd worker)
 
@@ -13,10 +14,11 @@ use std::hint::black_box;
 use std::path::Path;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use rcp_geom::{IcpParams, icp};
 use rcp_geom::{PatchRefineParams, refine_flow_by_patches};
 use rcp_model::RcpFlowEstimator;
 use rcp_pose::RcpPoseEstimator;
-use rcp_pose::estimator::refine_with_plane_icp;
+use rcp_pose::estimator::refine_with_plane_icp_from;
 use rcp_sim::{SceneKind, ShapeSplit, generate_flow_sample, generate_pose_pair, sample_points};
 
 #[global_allocator]
@@ -80,13 +82,17 @@ fn pose(c: &mut Criterion) {
     let net = RcpPoseEstimator::from_safetensors(&weights("rcp-pose.safetensors"))
         .expect("the shipped pose weights");
     let pair = generate_pose_pair(ShapeSplit::Validation, 1_000_000);
-    let start = net
-        .pose(&pair.src, &pair.tgt, 7)
-        .expect("the network's pose");
+    let starts = [
+        net.pose(&pair.src, &pair.tgt, 7)
+            .expect("the network's pose"),
+        icp(&pair.src, &pair.tgt, &IcpParams::default())
+            .expect("ICP's pose")
+            .transform,
+    ];
     let mut g = c.benchmark_group("refine/pose");
     g.sample_size(20);
-    g.bench_function("plane-13-starts/2048", |b| {
-        b.iter(|| black_box(refine_with_plane_icp(&pair.src, &pair.tgt, &start)))
+    g.bench_function("plane-26-starts/2048", |b| {
+        b.iter(|| black_box(refine_with_plane_icp_from(&pair.src, &pair.tgt, &starts)))
     });
     g.finish();
 }

@@ -175,6 +175,21 @@ pub fn refine_with_plane_icp(
     tgt: &[[f32; 3]],
     start: &RigidTransform,
 ) -> Result<RigidTransform, PoseError> {
+    refine_with_plane_icp_from(src, tgt, std::slice::from_ref(start))
+}
+
+/// [`refine_with_plane_icp`] from several starts (each with its turns); the lowest trimmed
+/// alignment cost over all of them wins (the first start, unrefined, included).
+pub fn refine_with_plane_icp_from(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    given: &[RigidTransform],
+) -> Result<RigidTransform, PoseError> {
+    let Some(start) = given.first() else {
+        return Err(PoseError::Input(
+            "plane ICP refinement needs a start".to_string(),
+        ));
+    };
     if src.len() < 3 || tgt.len() < 3 {
         return Err(PoseError::Input(format!(
             "plane ICP refinement needs 3 points per cloud, got {} and {}",
@@ -190,14 +205,16 @@ pub fn refine_with_plane_icp(
         .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
         .sum::<Vector3<f64>>()
         / src.len() as f64;
-    let mut starts = vec![*start];
-    for angle in RESTART_ANGLES_DEG {
-        for axis in [Vector3::x(), Vector3::y(), Vector3::z()] {
-            for sign in [-1.0, 1.0] {
-                let turn = UnitQuaternion::from_scaled_axis(axis * (sign * angle.to_radians()));
-                // the source turned about its centroid, then moved by the start
-                let about_centroid = RigidTransform::new(turn, centroid - turn * centroid);
-                starts.push(start.compose(&about_centroid));
+    let mut starts = given.to_vec();
+    for g in given {
+        for angle in RESTART_ANGLES_DEG {
+            for axis in [Vector3::x(), Vector3::y(), Vector3::z()] {
+                for sign in [-1.0, 1.0] {
+                    let turn = UnitQuaternion::from_scaled_axis(axis * (sign * angle.to_radians()));
+                    // the source turned about its centroid, then moved by the start
+                    let about_centroid = RigidTransform::new(turn, centroid - turn * centroid);
+                    starts.push(g.compose(&about_centroid));
+                }
             }
         }
     }
@@ -219,14 +236,23 @@ pub fn refine_with_plane_icp(
 }
 
 impl RcpPoseEstimator {
-    /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp`].
+    /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp_from`] its pose and from
+    /// the pose of point-to-point ICP from identity (when ICP finds one). Measured on two
+    /// selection splits of 30 pairs (seeds 3000000 and 5000000, 7 iterations), mean Error(R):
+    /// from the network's pose alone 2.07 and 2.81 deg, from ICP's alone 7.08 and 8.50, from
+    /// both 1.64 and 1.66.
     pub fn pose_refined_by_plane_icp(
         &self,
         src: &[[f32; 3]],
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<RigidTransform, PoseError> {
-        refine_with_plane_icp(src, tgt, &self.pose(src, tgt, iterations)?)
+        let network = self.pose(src, tgt, iterations)?;
+        let mut starts = vec![network];
+        if let Ok(r) = rcp_geom::icp(src, tgt, &rcp_geom::IcpParams::default()) {
+            starts.push(r.transform);
+        }
+        refine_with_plane_icp_from(src, tgt, &starts)
     }
 
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_icp`].

@@ -75,6 +75,10 @@ pub struct PairResult {
     /// the model's pose refined by ICP (`--refine-icp`), and the time of model + ICP
     pub refined: Option<PairErrors>,
     pub refined_ms: Option<f64>,
+    /// with `--refine-plane`: the same refinement started from ICP's pose instead (what the
+    /// network contributes), and the time of ICP + refinement
+    pub icp_refined: Option<PairErrors>,
+    pub icp_refined_ms: Option<f64>,
     /// predicted (model) and ICP poses as row-major 4x4
     pub model_pose: [[f64; 4]; 4],
     pub icp_pose: [[f64; 4]; 4],
@@ -100,6 +104,9 @@ pub struct EvalReport {
     /// what the refined row ran from the model's pose: `icp` or `plane` (trimmed
     /// point-to-plane ICP)
     pub refinement: Option<String>,
+    /// `--refine-plane`: the refinement started from ICP's pose
+    pub icp_refined: Option<Summary>,
+    pub mean_icp_refined_ms: Option<f64>,
     /// the model's errors after each iteration (index 0 = initial pose), same forward
     pub per_iteration: Vec<Summary>,
     pub pairs: Vec<PairResult>,
@@ -137,8 +144,8 @@ pub struct EvalOptions {
     /// also ICP started from the model's pose (default ICP parameters otherwise), reported as
     /// its own row
     pub refine_icp: bool,
-    /// the extra row is trimmed point-to-plane ICP from the model's pose
-    /// ([`crate::estimator::refine_with_plane_icp`]) instead
+    /// the extra row is trimmed point-to-plane ICP from the model's pose and from ICP's
+    /// ([`crate::estimator::refine_with_plane_icp_from`], what rcpd serves) instead
     pub refine_plane: bool,
     /// the model's Kabsch confidences replaced by the true overlap (a diagnostic ceiling; the
     /// report says so)
@@ -186,7 +193,11 @@ pub fn evaluate_with(
         let refined = if refine_icp {
             let t = Instant::now();
             let r = if opts.refine_plane {
-                crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &pred)
+                crate::estimator::refine_with_plane_icp_from(
+                    &pair.src,
+                    &pair.tgt,
+                    &[pred, icp_pose],
+                )
             } else {
                 crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &pred)
             }
@@ -194,6 +205,17 @@ pub fn evaluate_with(
             Some((
                 pair_errors(&r, &truth),
                 model_ms + t.elapsed().as_secs_f64() * 1e3,
+            ))
+        } else {
+            None
+        };
+        let icp_refined = if opts.refine_plane {
+            let t = Instant::now();
+            let r = crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &icp_pose)
+                .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
+            Some((
+                pair_errors(&r, &truth),
+                icp_ms + t.elapsed().as_secs_f64() * 1e3,
             ))
         } else {
             None
@@ -209,6 +231,8 @@ pub fn evaluate_with(
             icp_ms,
             refined: refined.map(|r| r.0),
             refined_ms: refined.map(|r| r.1),
+            icp_refined: icp_refined.map(|r| r.0),
+            icp_refined_ms: icp_refined.map(|r| r.1),
             model_pose: matrix_rows(&pred),
             icp_pose: matrix_rows(&icp_pose),
         });
@@ -231,6 +255,17 @@ pub fn evaluate_with(
         mean_refined_ms: refine_icp
             .then(|| results.iter().filter_map(|r| r.refined_ms).sum::<f64>() / n),
         refinement: refine_icp.then(|| if opts.refine_plane { "plane" } else { "icp" }.to_string()),
+        icp_refined: opts.refine_plane.then(|| {
+            summarise(
+                &results
+                    .iter()
+                    .filter_map(|r| r.icp_refined)
+                    .collect::<Vec<_>>(),
+            )
+        }),
+        mean_icp_refined_ms: opts
+            .refine_plane
+            .then(|| results.iter().filter_map(|r| r.icp_refined_ms).sum::<f64>() / n),
         per_iteration: per_iteration.iter().map(|e| summarise(e)).collect(),
         pairs: results,
     })
@@ -281,11 +316,18 @@ pub fn format_table(r: &EvalReport) -> String {
     out += &row("ICP (identity start)", &r.icp, r.mean_icp_ms);
     if let (Some(s), Some(ms)) = (&r.refined, r.mean_refined_ms) {
         let name = if r.refinement.as_deref() == Some("plane") {
-            "RCP pose + trimmed point-to-plane ICP from it"
+            "RCP pose + trimmed point-to-plane ICP from it and from ICP's pose (served)"
         } else {
             "RCP pose + ICP (ICP from the model's pose)"
         };
         out += &row(name, s, ms);
+    }
+    if let (Some(s), Some(ms)) = (&r.icp_refined, r.mean_icp_refined_ms) {
+        out += &row(
+            "ICP + the same refinement from ICP's pose (no network)",
+            s,
+            ms,
+        );
     }
     out += "\nRCP pose after each iteration (0 = initial pose):\n\n";
     out += "| iteration | Error(R) deg | Error(t) | median Error(R) | median Error(t) |\n|---|---|---|---|---|\n";
@@ -516,15 +558,44 @@ mod tests {
         .unwrap();
         assert_eq!(rp.refinement.as_deref(), Some("plane"));
         assert!(format_table(&rp).contains("trimmed point-to-plane"));
+        assert!(format_table(&rp).contains("no network"));
+        assert_eq!(rp.icp_refined.unwrap().pairs, 2);
+        // the report's poses went through a 4x4 matrix: equal to round-off
+        let close = |a: Option<PairErrors>, b: PairErrors| {
+            let a = a.expect("an entry");
+            (a.error_r_deg - b.error_r_deg).abs() < 1e-9
+                && (a.error_t - b.error_t).abs() < 1e-9
+                && (a.mae_r_deg - b.mae_r_deg).abs() < 1e-9
+                && (a.mae_t - b.mae_t).abs() < 1e-9
+        };
+        let pose_of = |m: &[[f64; 4]; 4]| {
+            rcp_geom::RigidTransform::from_matrix(&rcp_geom::nalgebra::Matrix4::from_fn(|i, j| {
+                m[i][j]
+            }))
+            .unwrap()
+        };
         for (p, (_, pair)) in rp.pairs.iter().zip(&back) {
-            let start = rcp_geom::RigidTransform::from_matrix(
-                &rcp_geom::nalgebra::Matrix4::from_fn(|i, j| p.model_pose[i][j]),
-            )
-            .unwrap();
-            let want =
-                crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &start).unwrap();
+            let (model, icp) = (pose_of(&p.model_pose), pose_of(&p.icp_pose));
             let truth = transform_of(pair).unwrap();
-            assert_eq!(p.refined, Some(pair_errors(&want, &truth)));
+            let both =
+                crate::estimator::refine_with_plane_icp_from(&pair.src, &pair.tgt, &[model, icp])
+                    .unwrap();
+            assert!(
+                close(p.refined, pair_errors(&both, &truth)),
+                "{:?}",
+                p.refined
+            );
+            let from_icp =
+                crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &icp).unwrap();
+            assert!(close(p.icp_refined, pair_errors(&from_icp, &truth)));
+            // the served path runs the same refinement from the same two starts
+            let served = est
+                .pose_refined_by_plane_icp(&pair.src, &pair.tgt, 1)
+                .unwrap();
+            assert!(close(
+                Some(pair_errors(&served, &truth)),
+                pair_errors(&both, &truth)
+            ));
         }
         // --oracle-confidence: said in the report and the title; the poses are those of the
         // estimator's true-overlap path

@@ -111,8 +111,9 @@ pub enum EstimatorKind {
 /// `--pose-refine` choices: what the rcp estimator does after the registration network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PoseRefine {
-    /// Trimmed point-to-plane ICP from the network's pose and from 12 turns of it, keeping the
-    /// best-aligned result (`rcp_pose::estimator::refine_with_plane_icp`).
+    /// Trimmed point-to-plane ICP from the network's pose, from point-to-point ICP's and from
+    /// 12 turns of each, keeping the best-aligned result
+    /// (`rcp_pose::RcpPoseEstimator::pose_refined_by_plane_icp`).
     Plane,
     /// The network's pose as it is.
     None,

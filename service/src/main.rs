@@ -46,8 +46,8 @@ struct Args {
     #[arg(long, value_enum, default_value_t = FlowRefine::Patches)]
     flow_refine: FlowRefine,
     /// What follows the registration network for `pose` requests with `--estimator rcp`:
-    /// `plane` runs trimmed point-to-plane ICP from its pose and from 12 turns of it and keeps
-    /// the best-aligned result; `icp` refines it with plain point-to-point ICP; `none` returns
+    /// `plane` runs trimmed point-to-plane ICP from its pose, from point-to-point ICP's and from
+    /// 12 turns of each, and keeps the best-aligned result; `icp` refines it with plain point-to-point ICP; `none` returns
     /// it as is.
     #[arg(long, value_enum, default_value_t = PoseRefine::Plane)]
     pose_refine: PoseRefine,
