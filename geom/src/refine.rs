@@ -10,11 +10,12 @@
 //! lands it to the target. After the passes, adjacent patches that move alike are fitted as
 //! one rigid body, whose motion a patch takes where it fits that patch about as well: on a
 //! flat part of an object only the rest of the body says where along the surface it belongs.
+//! Two more rounds of one pass and one merge follow.
 //!
 //! Measured with the shipped flow weights on the validation split (`rcp-eval --sim things|lidar
 //! --count 8 --seed 100 --iters 7`, session 7): things-like EPE3D 0.141 m for the network
-//! alone, 0.060 with these defaults but no body merge, 0.057 with it (0.042 and 0.034 on seed
-//! 200); LiDAR 0.094 alone, 0.004 refined. The HPLFlowNet convention draws both clouds from
+//! alone, 0.060 with these defaults but no body merge, 0.057 with one merge round, 0.052 with
+//! three (seed 200: 0.042, 0.034, 0.029); LiDAR 0.094 alone, 0.002-0.004 refined. The HPLFlowNet convention draws both clouds from
 //! the same surface samples, which favours fitting onto points; with 2 cm of independent noise
 //! on the target (`--target-noise 0.02`) refinement still took things-like scenes from 0.146
 //! to 0.087 and LiDAR from 0.097 to 0.042 on 4 pairs.
@@ -54,6 +55,9 @@ pub struct PatchRefineParams {
     /// After the passes, adjacent patches whose motions differ by less than this (metres, mean
     /// over a patch) are fitted as one rigid body (0: off).
     pub merge_distance: f32,
+    /// Body merges (with a merge distance): the first after the passes, each later one after
+    /// one more pass that starts from the merged motions.
+    pub merge_rounds: usize,
 }
 
 /// Neighbours of the target normals' covariance.
@@ -71,6 +75,7 @@ impl Default for PatchRefineParams {
             point_to_plane: true,
             borrow_from: 8,
             merge_distance: 0.1,
+            merge_rounds: 3,
         }
     }
 }
@@ -259,13 +264,23 @@ pub fn refine_flow_by_patches(
     let target = IcpTarget::new(tgt, params.point_to_plane);
     let mut flow = flow.to_vec();
     let mut motions = vec![None; seeds.len()];
-    for _ in 0..params.passes {
-        (flow, motions) = refine_pass(src, &target, &flow, &motions, &patches, params);
-    }
-    if params.merge_distance > 0.0 {
-        let moved = moved_by(src, &flow);
-        let merged = consolidate(src, &target, &moved, &motions, &patches, params);
-        flow = blend(src, &target, &moved, &merged, &patches, params);
+    let rounds = if params.merge_distance > 0.0 {
+        params.merge_rounds.max(1)
+    } else {
+        1
+    };
+    for round in 0..rounds {
+        // the first round runs every pass, each later one a single pass before its merge
+        let passes = if round == 0 { params.passes } else { 1 };
+        for _ in 0..passes {
+            (flow, motions) = refine_pass(src, &target, &flow, &motions, &patches, params);
+        }
+        if params.merge_distance > 0.0 {
+            let moved = moved_by(src, &flow);
+            let merged = consolidate(src, &target, &moved, &motions, &patches, params);
+            flow = blend(src, &target, &moved, &merged, &patches, params);
+            motions = merged;
+        }
     }
     Ok(flow)
 }

@@ -119,6 +119,9 @@ struct Args {
     /// Refinement: fit adjacent patches whose motions agree within this as one body (metres).
     #[arg(long, default_value_t = PatchRefineParams::default().merge_distance)]
     refine_merge_distance: f32,
+    /// Refinement: body merges, each after one more pass.
+    #[arg(long, default_value_t = PatchRefineParams::default().merge_rounds)]
+    refine_merge_rounds: usize,
     #[arg(long)]
     json: Option<PathBuf>,
     /// Batch norms use each cloud's own statistics instead of the running ones (the default
@@ -279,6 +282,7 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
             point_to_plane: a.refine_point_to_plane,
             borrow_from: a.refine_borrow_from,
             merge_distance: a.refine_merge_distance,
+            merge_rounds: a.refine_merge_rounds,
             ..PatchRefineParams::default()
         }),
         pictures: a.pictures.clone(),
