@@ -150,7 +150,8 @@ impl<'a> IcpTarget<'a> {
 /// Trimmed ICP of the rigid body `src` onto `target` from `start`: each of `iterations`
 /// alternations matches every moved point to its nearest target point and fits the nearest
 /// `keep` share of the matches, along the target's normals when it has them (point-to-plane)
-/// or onto the matched points (Kabsch). Stops early where a fit is degenerate.
+/// or onto the matched points (Kabsch). Stops early where a fit is degenerate or has
+/// converged ([`CONVERGED_STEP`]).
 pub fn trimmed_icp(
     src: &[[f32; 3]],
     target: &IcpTarget,
@@ -165,8 +166,11 @@ pub fn trimmed_icp(
         let matches: Vec<(u32, f32)> = moved.iter().map(|p| target.index.nearest(*p)).collect();
         order.clear();
         order.extend(0..src.len());
-        order.sort_by(|&i, &j| matches[i].1.total_cmp(&matches[j].1));
         let n = ((src.len() as f64 * keep).ceil() as usize).clamp(3.min(src.len()), src.len());
+        if n < order.len() {
+            // the n nearest matches, in no particular order
+            order.select_nth_unstable_by(n - 1, |&i, &j| matches[i].1.total_cmp(&matches[j].1));
+        }
         let kept = &order[..n];
         let from: Vec<[f32; 3]> = kept.iter().map(|&i| moved[i]).collect();
         let to: Vec<[f32; 3]> = kept
@@ -185,9 +189,21 @@ pub fn trimmed_icp(
             break;
         };
         current = update.compose(&current);
+        let largest_step = from
+            .iter()
+            .map(|p| crate::squared_distance(update.apply(*p), *p))
+            .fold(0.0f32, f32::max)
+            .sqrt();
+        if largest_step < CONVERGED_STEP {
+            break;
+        }
     }
     current
 }
+
+/// [`trimmed_icp`] stops once an alternation moves no fitted point farther than this (in the
+/// clouds' unit: metres for scenes).
+const CONVERGED_STEP: f32 = 1e-5;
 
 /// One patch (`a` moved to `b` by the flow): its refined motion, or None where refinement did
 /// not bring it closer to the target than the flow it started from. Besides the motion that
