@@ -141,12 +141,30 @@ pub struct EstimatorOptions {
     pub pose_weights: Option<PathBuf>,
     /// What follows the scene-flow network for `rcp` flow requests.
     pub flow_refine: FlowRefine,
+    /// Body-merge rounds of the patch refinement (0: none, the cheapest).
+    pub flow_refine_merge_rounds: usize,
     /// What follows the registration network for `rcp` pose requests.
     pub pose_refine: PoseRefine,
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
     pub icp: crate::icp::IcpSettings,
+}
+
+impl EstimatorOptions {
+    /// The patch refinement's settings, None when flow is served unrefined.
+    pub fn flow_refine_params(&self) -> Option<rcp_geom::PatchRefineParams> {
+        let defaults = rcp_geom::PatchRefineParams::default();
+        (self.flow_refine == FlowRefine::Patches).then_some(rcp_geom::PatchRefineParams {
+            merge_rounds: self.flow_refine_merge_rounds,
+            merge_distance: if self.flow_refine_merge_rounds == 0 {
+                0.0
+            } else {
+                defaults.merge_distance
+            },
+            ..defaults
+        })
+    }
 }
 
 /// Why no estimator could be built.
@@ -168,7 +186,7 @@ pub fn build(
         EstimatorKind::Rcp => Ok(Arc::new(crate::rcp::RcpEstimator::load(
             options.weights.as_ref(),
             options.pose_weights.as_ref(),
-            options.flow_refine,
+            options.flow_refine_params(),
             options.pose_refine,
             options.pose_second_start,
         )?)),
@@ -180,4 +198,42 @@ pub(crate) fn timed<T>(f: impl FnOnce() -> T) -> (T, Duration) {
     let start = Instant::now();
     let value = f();
     (value, start.elapsed())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn options(flow_refine: FlowRefine, rounds: usize) -> EstimatorOptions {
+        EstimatorOptions {
+            weights: None,
+            pose_weights: None,
+            flow_refine,
+            flow_refine_merge_rounds: rounds,
+            pose_refine: PoseRefine::Plane,
+            pose_second_start: None,
+            icp: crate::icp::IcpSettings::default(),
+        }
+    }
+
+    #[test]
+    fn flow_refine_flags_map_to_the_patch_settings() {
+        assert_eq!(options(FlowRefine::None, 3).flow_refine_params(), None);
+        let defaults = rcp_geom::PatchRefineParams::default();
+        assert_eq!(
+            options(FlowRefine::Patches, defaults.merge_rounds).flow_refine_params(),
+            Some(defaults.clone())
+        );
+        let cheapest = options(FlowRefine::Patches, 0)
+            .flow_refine_params()
+            .unwrap();
+        assert_eq!(cheapest.merge_distance, 0.0);
+        let one = options(FlowRefine::Patches, 1)
+            .flow_refine_params()
+            .unwrap();
+        assert_eq!(
+            (one.merge_rounds, one.merge_distance),
+            (1, defaults.merge_distance)
+        );
+    }
 }

@@ -45,6 +45,13 @@ struct Args {
     /// network's flow as it is.
     #[arg(long, value_enum, default_value_t = FlowRefine::Patches)]
     flow_refine: FlowRefine,
+    /// Body-merge rounds of `--flow-refine patches`: after the patch passes, adjacent patches
+    /// that move alike are fitted as one rigid body, then one more pass and merge per round.
+    /// 3 (default) is the most accurate measured, 0 the cheapest (about 0.55 against 1.3 s
+    /// per 8192-point pair on one thread; BENCHMARKS.md, session 7).
+    #[arg(long, default_value_t = rcp_geom::PatchRefineParams::default().merge_rounds as u8,
+          value_parser = clap::value_parser!(u8).range(0..=8))]
+    flow_refine_merge_rounds: u8,
     /// What follows the registration network for `pose` requests with `--estimator rcp`:
     /// `plane` runs trimmed point-to-plane ICP from its pose, from point-to-point ICP's and from
     /// 12 turns of each, and keeps the best-aligned result; `icp` refines it with plain point-to-point ICP; `none` returns
@@ -155,6 +162,7 @@ fn main() -> ExitCode {
             weights: args.weights.clone(),
             pose_weights: args.pose_weights.clone(),
             flow_refine: args.flow_refine,
+            flow_refine_merge_rounds: usize::from(args.flow_refine_merge_rounds),
             pose_refine: args.pose_refine,
             pose_second_start: args.pose_second_start,
             icp: IcpSettings {

@@ -11,7 +11,7 @@ use rcp_geom::{PatchRefineParams, refine_flow_by_patches};
 use rcp_model::RcpFlowEstimator;
 use rcp_pose::RcpPoseEstimator;
 
-use crate::estimator::{Estimate, Estimator, EstimatorError, FlowRefine, PoseRefine, timed};
+use crate::estimator::{Estimate, Estimator, EstimatorError, PoseRefine, timed};
 
 // The wire's limits and the network's are written twice (rcp-model knows nothing of the
 // protocol); these keep them equal.
@@ -48,7 +48,8 @@ pub enum RcpLoadError {
 pub struct RcpEstimator {
     flow: RcpFlowEstimator,
     pose: RcpPoseEstimator,
-    flow_refine: FlowRefine,
+    /// The patch refinement after the flow network, if any.
+    flow_refine: Option<PatchRefineParams>,
     pose_refine: PoseRefine,
 }
 
@@ -61,7 +62,7 @@ impl RcpEstimator {
     pub fn load(
         flow_weights: Option<&PathBuf>,
         pose_weights: Option<&PathBuf>,
-        flow_refine: FlowRefine,
+        flow_refine: Option<PatchRefineParams>,
         pose_refine: PoseRefine,
         pose_second_start: Option<bool>,
     ) -> Result<Self, RcpLoadError> {
@@ -136,10 +137,9 @@ impl Estimator for RcpEstimator {
             self.flow
                 .flow_into(source, target, iterations as usize, out)
                 .map_err(|e| EstimatorError(e.to_string()))?;
-            if self.flow_refine == FlowRefine::Patches {
-                let refined =
-                    refine_flow_by_patches(source, target, out, &PatchRefineParams::default())
-                        .map_err(|e| EstimatorError(format!("flow refinement: {e}")))?;
+            if let Some(params) = &self.flow_refine {
+                let refined = refine_flow_by_patches(source, target, out, params)
+                    .map_err(|e| EstimatorError(format!("flow refinement: {e}")))?;
                 out.copy_from_slice(&refined);
             }
             Ok(())
@@ -196,8 +196,7 @@ mod tests {
             (Some(true), true),
             (Some(false), false),
         ] {
-            let est = RcpEstimator::load(None, None, FlowRefine::Patches, PoseRefine::None, flag)
-                .unwrap();
+            let est = RcpEstimator::load(None, None, None, PoseRefine::None, flag).unwrap();
             assert_eq!(est.pose.net().config().second_start, want, "{flag:?}");
         }
     }

@@ -112,6 +112,7 @@ impl InProcess {
                 weights: None,
                 pose_weights: None,
                 flow_refine: FlowRefine::Patches,
+                flow_refine_merge_rounds: 3,
                 pose_refine: PoseRefine::None,
                 pose_second_start: None,
                 icp: IcpSettings::default(),
