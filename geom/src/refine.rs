@@ -15,10 +15,11 @@
 //! Measured with the shipped flow weights on the validation split (`rcp-eval --sim things|lidar
 //! --count 8 --seed 100 --iters 7`, session 7): things-like EPE3D 0.141 m for the network
 //! alone, 0.060 with these defaults but no body merge, 0.057 with one merge round, 0.052 with
-//! three (seed 200: 0.042, 0.034, 0.029); LiDAR 0.094 alone, 0.002-0.004 refined. The HPLFlowNet convention draws both clouds from
-//! the same surface samples, which favours fitting onto points; with 2 cm of independent noise
-//! on the target (`--target-noise 0.02`) refinement still took things-like scenes from 0.146
-//! to 0.087 and LiDAR from 0.097 to 0.042 on 4 pairs.
+//! three (seed 200: 0.042, 0.034, 0.029); LiDAR 0.094 alone, 0.002 refined. The HPLFlowNet
+//! convention draws both clouds from the same surface samples, which favours fitting onto
+//! points; with 2 cm of independent noise on every target point (`--target-noise 0.02`, 30
+//! held-out pairs) the defaults still took things-like scenes from 0.142 to 0.069 and LiDAR
+//! from 0.126 to 0.016.
 
 use rayon::prelude::*;
 
@@ -39,8 +40,8 @@ pub struct PatchRefineParams {
     /// Share of a patch's matches, the nearest ones, that each alternation fits: the rest may
     /// have no counterpart (occlusion, the edge of the view).
     pub keep: f64,
-    /// Refinement rounds, each starting from the last one's flow (the patches re-fit to the
-    /// blended flow).
+    /// Passes before the first body merge, each starting from the last one's flow (the
+    /// patches re-fit to the blended flow).
     pub passes: usize,
     /// Where several patches cover a point, each patch's motion is weighted by its inverse
     /// seed distance over (this floor + the moved point's distance to the target), in metres:
