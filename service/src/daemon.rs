@@ -408,6 +408,11 @@ fn validate(config: &DaemonConfig) -> Result<(), DaemonError> {
     Ok(())
 }
 
+/// How long the receive loop keeps retrying at once when a client's borrow is still held (see
+/// `receive_loop`), yielding the core between tries; beyond it the request waits for the
+/// next tick, as a request from a client over its in-flight limit does.
+const BORROW_RETRY: Duration = Duration::from_millis(1);
+
 #[allow(clippy::too_many_arguments)]
 fn receive_loop(
     config: &DaemonConfig,
@@ -426,6 +431,7 @@ fn receive_loop(
     let mut last_cleanup = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         let mut got = false;
+        let mut borrow_held_since: Option<Instant> = None;
         loop {
             match server.receive() {
                 Ok(Some(request)) => {
@@ -433,6 +439,16 @@ fn receive_loop(
                     dispatch(request, service, notifier, queue, shared, limits);
                 }
                 Ok(None) => break,
+                // A worker has sent its answer and is about to release the request it
+                // borrowed; a client that saw the answer before the release and sent its next
+                // request at once finds its one borrow still held. That clears within
+                // microseconds: retry at once rather than leave the request for the next tick.
+                Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows)
+                    if borrow_held_since.get_or_insert_with(Instant::now).elapsed()
+                        < BORROW_RETRY =>
+                {
+                    std::thread::yield_now();
+                }
                 Err(e) => {
                     warn!(error = ?e, "receive failed");
                     break;
