@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use clap::Parser;
+use clap::{Parser, ValueEnum};
 use rcp_service::daemon::{self, DaemonConfig};
 use rcp_service::estimator::{EstimatorKind, EstimatorOptions, FlowRefine, PoseRefine};
 use rcp_service::icp::IcpSettings;
@@ -184,10 +184,30 @@ fn main() -> ExitCode {
     };
     // The wire's ServiceInfo has no field for it, so only the ready line shows it.
     let worker_threads = config.worker_threads;
+    // What follows the networks, for an operator reading the log (the wire has no field).
+    let refinements = match config.estimator {
+        EstimatorKind::Rcp => format!(
+            " flow_refine={}{} pose_refine={}",
+            args.flow_refine
+                .to_possible_value()
+                .expect("a value")
+                .get_name(),
+            if args.flow_refine == FlowRefine::Patches {
+                format!(" merge_rounds={}", args.flow_refine_merge_rounds)
+            } else {
+                String::new()
+            },
+            args.pose_refine
+                .to_possible_value()
+                .expect("a value")
+                .get_name()
+        ),
+        EstimatorKind::Icp => String::new(),
+    };
     let result = daemon::run(&config, stop, |info| {
         tracing::info!(
             "ready service={} estimator={} points<={} workers={} worker_threads={} queue={} \
-             max_clients={} spin_us={}",
+             max_clients={} spin_us={}{}",
             config.service,
             rcp_proto::read_fixed_str(&info.estimator),
             info.max_points,
@@ -195,7 +215,8 @@ fn main() -> ExitCode {
             worker_threads,
             info.queue_capacity,
             info.max_clients,
-            info.spin_us
+            info.spin_us,
+            refinements
         );
     });
     match result {
