@@ -428,7 +428,7 @@ struct Patches<'a> {
     weights: &'a [f32],
 }
 
-/// One round of [`refine_flow_by_patches`].
+/// One pass of [`refine_flow_by_patches`].
 fn refine_pass(
     src: &[[f32; 3]],
     target: &IcpTarget,
