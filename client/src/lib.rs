@@ -2,7 +2,8 @@
 //!
 //! ```no_run
 //! use std::time::Duration;
-//! let mut client = rcp_client::Client::connect("rcp", Duration::from_secs(2))?;
+//! // the timeout bounds every call: an 8192-point flow takes 2-3 s on 2 cores
+//! let mut client = rcp_client::Client::connect("rcp", Duration::from_secs(30))?;
 //! let source = vec![[0.0f32, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
 //! let target: Vec<[f32; 3]> = source.iter().map(|p| [p[0] + 0.1, p[1], p[2]]).collect();
 //! let flow = client.flow(&source, &target, 7)?;
