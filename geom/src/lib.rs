@@ -21,7 +21,7 @@ pub use neighbours::{
     knn_brute_force, prefix, three_nn_weights, three_nn_weights_with,
 };
 pub use plane::{normals, point_to_plane_step};
-pub use refine::{IcpTarget, PatchRefineParams, refine_flow_by_patches, trimmed_icp};
+pub use refine::{IcpTarget, PatchRefineParams, refine_flow_by_patches, trimmed_icp, trimmed_mean};
 pub use sampling::{canonical_start, farthest_point_sampling, gather_points};
 pub use transform::RigidTransform;
 

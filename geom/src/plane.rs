@@ -2,10 +2,11 @@
 //! the flow's patch refinement both fit correspondences along the target's normals.
 //!
 //! A Kabsch fit onto closest points is one step of point-to-point ICP, whose convergence is
-//! linear and slow when the clouds must slide along their surfaces. Measured in session 6 on 20 validation pairs with no rotation (shipped
-//! weights, Kabsch confidences set to the true overlap): the translation error only fell from
-//! 0.19 to 0.077 in 7 iterations. Fitting the same correspondences point-to-plane (distance
-//! along the target's normal only) lets the cloud slide, as point-to-plane ICP does.
+//! linear and slow when the clouds must slide along their surfaces. Measured in session 6 on 20
+//! validation pairs with no rotation (shipped pose weights, Kabsch confidences set to the true
+//! overlap): the translation error only fell from 0.19 to 0.077 in 7 iterations. Fitting the
+//! same correspondences point-to-plane (distance along the target's normal only) lets the cloud
+//! slide, as point-to-plane ICP does.
 
 use nalgebra::{Matrix3, Matrix6, SymmetricEigen, UnitQuaternion, Vector3, Vector6};
 

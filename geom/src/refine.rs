@@ -10,7 +10,7 @@
 //! lands it to the target. After the passes, adjacent patches that move alike are fitted as
 //! one rigid body, whose motion a patch takes where it fits that patch about as well: on a
 //! flat part of an object only the rest of the body says where along the surface it belongs.
-//! Two more rounds of one pass and one merge follow.
+//! By default two more rounds of one pass and one merge follow.
 //!
 //! Measured with the shipped flow weights on the validation split (`rcp-eval --sim things|lidar
 //! --count 8 --seed 100 --iters 7`, session 7): things-like EPE3D 0.141 m for the network
@@ -54,10 +54,10 @@ pub struct PatchRefineParams {
     /// this many nearest patches' motions of the last pass (0: its own flow only).
     pub borrow_from: usize,
     /// After the passes, adjacent patches whose motions differ by less than this (metres, mean
-    /// over a patch) are fitted as one rigid body (0: off).
+    /// over a patch) are fitted as one rigid body (0: no merge).
     pub merge_distance: f32,
-    /// Body merges (with a merge distance): the first after the passes, each later one after
-    /// one more pass that starts from the merged motions.
+    /// Body merges: the first after the passes, each later one after one more pass that starts
+    /// from the merged motions (0: no merge).
     pub merge_rounds: usize,
 }
 
@@ -111,11 +111,12 @@ impl PatchRefineParams {
     }
 }
 
-/// Mean of the nearest `keep` share of `d` (sorted in place).
-fn trimmed_mean(d: &mut [f32], keep: f64) -> f32 {
+/// Mean of the smallest `keep` share of the distances `d` (sorted in place; 0 when empty): a
+/// trimmed alignment cost, blind to the part of a cloud the other one lacks.
+pub fn trimmed_mean(d: &mut [f32], keep: f64) -> f32 {
     d.sort_by(f32::total_cmp);
-    let n = ((d.len() as f64 * keep).ceil() as usize).clamp(1, d.len());
-    d[..n].iter().sum::<f32>() / n as f32
+    let n = ((d.len() as f64 * keep).ceil() as usize).clamp(1, d.len().max(1));
+    d[..n.min(d.len())].iter().sum::<f32>() / n as f32
 }
 
 /// Distance of each point to the nearest target point.
@@ -261,43 +262,26 @@ pub fn refine_flow_by_patches(
             needed: 3,
         });
     }
-    let seeds_idx =
-        farthest_point_sampling(src, params.patches.min(src.len()), canonical_start(src));
-    let seeds = gather_points(src, &seeds_idx);
-    let k = params.patch_points.min(src.len());
-    let (patch_idx, _) = KnnIndex::new(src).knn(&seeds, k);
-    let seed_index = KnnIndex::new(&seeds);
-    let (near, w) = three_nn_weights(&seed_index, src);
-    let adjacent = (params.borrow_from + 1).min(seeds.len());
-    let (neighbours, _) = seed_index.knn(&seeds, adjacent);
-    let patches = Patches {
-        members: &patch_idx,
-        size: k,
-        near: &near,
-        weights: &w,
-        neighbours: &neighbours,
-        adjacent,
-    };
+    let patches = Patches::new(src, params);
     let target = IcpTarget::new(tgt, params.point_to_plane);
     let mut flow = flow.to_vec();
-    let mut motions = vec![None; seeds.len()];
-    let rounds = if params.merge_distance > 0.0 {
-        params.merge_rounds.max(1)
+    let mut motions = vec![None; patches.count()];
+    for _ in 0..params.passes {
+        (flow, motions) = refine_pass(src, &target, &flow, &motions, &patches, params);
+    }
+    let merges = if params.merge_distance > 0.0 {
+        params.merge_rounds
     } else {
-        1
+        0
     };
-    for round in 0..rounds {
-        // the first round runs every pass, each later one a single pass before its merge
-        let passes = if round == 0 { params.passes } else { 1 };
-        for _ in 0..passes {
+    for round in 0..merges {
+        // each merge after the first follows one more pass
+        if round > 0 {
             (flow, motions) = refine_pass(src, &target, &flow, &motions, &patches, params);
         }
-        if params.merge_distance > 0.0 {
-            let moved = moved_by(src, &flow);
-            let merged = consolidate(src, &target, &moved, &motions, &patches, params);
-            flow = blend(src, &target, &moved, &merged, &patches, params);
-            motions = merged;
-        }
+        let moved = moved_by(src, &flow);
+        motions = consolidate(src, &target, &moved, &motions, &patches, params);
+        flow = blend(src, &target, &moved, &motions, &patches, params);
     }
     Ok(flow)
 }
@@ -338,19 +322,18 @@ fn consolidate(
     patches: &Patches,
     params: &PatchRefineParams,
 ) -> Vec<Option<RigidTransform>> {
-    let members: Vec<&[u32]> = patches.members.chunks(patches.size).collect();
-    let points = |j: usize, from: &[[f32; 3]]| -> Vec<[f32; 3]> {
-        members[j].iter().map(|&i| from[i as usize]).collect()
-    };
+    let count = patches.count();
     // each patch's motion: its refined one, else the rigid fit of the flow it kept
-    let own: Vec<Option<RigidTransform>> = (0..members.len())
+    let own: Vec<Option<RigidTransform>> = (0..count)
         .into_par_iter()
-        .map(|j| motions[j].or_else(|| kabsch(&points(j, src), &points(j, moved), None).ok()))
+        .map(|j| {
+            motions[j].or_else(|| kabsch(patches.source(j), &patches.gather(j, moved), None).ok())
+        })
         .collect();
-    let mut parent: Vec<usize> = (0..members.len()).collect();
+    let mut parent: Vec<usize> = (0..count).collect();
     for (j, adjacent) in patches.neighbours.chunks(patches.adjacent).enumerate() {
         let Some(mj) = own[j] else { continue };
-        let a = points(j, src);
+        let a = patches.source(j);
         for &i in adjacent {
             let i = i as usize;
             let Some(mi) = own[i] else { continue };
@@ -369,7 +352,7 @@ fn consolidate(
         }
     }
     let mut bodies: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
-    for j in 0..members.len() {
+    for j in 0..count {
         let r = root(&mut parent, j);
         bodies.entry(r).or_default().push(j);
     }
@@ -383,7 +366,7 @@ fn consolidate(
             let mut taken = vec![false; src.len()];
             let mut idx = Vec::new();
             for &j in &body {
-                for &i in members[j] {
+                for &i in &patches.members[j * patches.size..(j + 1) * patches.size] {
                     if !std::mem::replace(&mut taken[i as usize], true) {
                         idx.push(i as usize);
                     }
@@ -400,12 +383,12 @@ fn consolidate(
     for (body, motion) in fitted {
         let Some(m) = motion else { continue };
         for j in body {
-            let a = points(j, src);
-            let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(&a), params.keep);
+            let a = patches.source(j);
+            let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(a), params.keep);
             // a patch without a refined motion kept its flow: that is what the body must beat
             let own_cost = match motions[j] {
                 Some(t) => cost(&t),
-                None => target.trimmed_cost(&points(j, moved), params.keep),
+                None => target.trimmed_cost(&patches.gather(j, moved), params.keep),
             };
             if cost(&m) <= own_cost * (1.0 + MERGE_SLACK) + MERGE_TOLERANCE_M {
                 out[j] = Some(m);
@@ -416,16 +399,59 @@ fn consolidate(
 }
 
 /// The patch cover of the source, fixed over the passes.
-struct Patches<'a> {
+struct Patches {
     /// `size` source indices per patch.
-    members: &'a [u32],
+    members: Vec<u32>,
+    /// The source points of `members`, in the same order.
+    points: Vec<[f32; 3]>,
     size: usize,
     /// Each seed's `adjacent` nearest seeds (itself first).
-    neighbours: &'a [u32],
+    neighbours: Vec<u32>,
     adjacent: usize,
     /// Each source point's 3 nearest seeds and their inverse-distance weights.
-    near: &'a [u32],
-    weights: &'a [f32],
+    near: Vec<u32>,
+    weights: Vec<f32>,
+}
+
+impl Patches {
+    /// Seeds by farthest-point sampling, each with its `patch_points` nearest source points.
+    fn new(src: &[[f32; 3]], params: &PatchRefineParams) -> Self {
+        let seeds_idx =
+            farthest_point_sampling(src, params.patches.min(src.len()), canonical_start(src));
+        let seeds = gather_points(src, &seeds_idx);
+        let size = params.patch_points.min(src.len());
+        let (members, _) = KnnIndex::new(src).knn(&seeds, size);
+        let seed_index = KnnIndex::new(&seeds);
+        let (near, weights) = three_nn_weights(&seed_index, src);
+        let adjacent = (params.borrow_from + 1).min(seeds.len());
+        let (neighbours, _) = seed_index.knn(&seeds, adjacent);
+        Self {
+            points: gather_points(src, &members),
+            members,
+            size,
+            neighbours,
+            adjacent,
+            near,
+            weights,
+        }
+    }
+
+    fn count(&self) -> usize {
+        self.members.len() / self.size
+    }
+
+    /// Patch `j`'s source points.
+    fn source(&self, j: usize) -> &[[f32; 3]] {
+        &self.points[j * self.size..(j + 1) * self.size]
+    }
+
+    /// Patch `j`'s points taken from `cloud` (one entry per source point).
+    fn gather(&self, j: usize, cloud: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        self.members[j * self.size..(j + 1) * self.size]
+            .iter()
+            .map(|&i| cloud[i as usize])
+            .collect()
+    }
 }
 
 /// One pass of [`refine_flow_by_patches`].
@@ -438,18 +464,16 @@ fn refine_pass(
     params: &PatchRefineParams,
 ) -> (Vec<[f32; 3]>, Vec<Option<RigidTransform>>) {
     let moved = moved_by(src, flow);
-    let motions: Vec<Option<RigidTransform>> = patches
-        .members
-        .par_chunks(patches.size)
+    let motions: Vec<Option<RigidTransform>> = (0..patches.count())
+        .into_par_iter()
         .zip(patches.neighbours.par_chunks(patches.adjacent))
-        .map(|(members, adjacent)| {
-            let a: Vec<[f32; 3]> = members.iter().map(|&i| src[i as usize]).collect();
-            let b: Vec<[f32; 3]> = members.iter().map(|&i| moved[i as usize]).collect();
+        .map(|(j, adjacent)| {
             let borrowed: Vec<RigidTransform> = adjacent
                 .iter()
-                .filter_map(|&j| previous[j as usize])
+                .filter_map(|&i| previous[i as usize])
                 .collect();
-            refine_patch(&a, &b, &borrowed, target, params)
+            let b = patches.gather(j, &moved);
+            refine_patch(patches.source(j), &b, &borrowed, target, params)
         })
         .collect();
     let flow = blend(src, target, &moved, &motions, patches, params);
@@ -467,7 +491,7 @@ fn blend(
     patches: &Patches,
     params: &PatchRefineParams,
 ) -> Vec<[f32; 3]> {
-    let (near, w) = (patches.near, patches.weights);
+    let (near, w) = (&patches.near, &patches.weights);
     src.iter()
         .enumerate()
         .map(|(i, p)| {
@@ -640,6 +664,23 @@ mod tests {
             merged < 0.75 * apart,
             "floor EPE {apart} apart, {merged} merged"
         );
+    }
+
+    /// No merge round means no body merge, whatever the merge distance.
+    #[test]
+    fn zero_merge_rounds_is_no_merge() {
+        let (src, tgt, gt) = two_objects(600);
+        let off: Vec<[f32; 3]> = gt.iter().map(|g| [g[0] + 0.04, g[1], g[2]]).collect();
+        let with = |merge_distance: f32, merge_rounds: usize| {
+            let params = PatchRefineParams {
+                patches: 32,
+                merge_distance,
+                merge_rounds,
+                ..Default::default()
+            };
+            refine_flow_by_patches(&src, &tgt, &off, &params).unwrap()
+        };
+        assert_eq!(with(0.1, 0), with(0.0, 3));
     }
 
     #[test]

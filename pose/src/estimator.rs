@@ -185,20 +185,28 @@ pub fn refine_with_plane_icp_from(
     tgt: &[[f32; 3]],
     given: &[RigidTransform],
 ) -> Result<RigidTransform, PoseError> {
+    refine_onto(src, &rcp_geom::IcpTarget::new(tgt, true), given)
+}
+
+/// [`refine_with_plane_icp_from`] onto an indexed target (with normals).
+fn refine_onto(
+    src: &[[f32; 3]],
+    target: &rcp_geom::IcpTarget,
+    given: &[RigidTransform],
+) -> Result<RigidTransform, PoseError> {
     let Some(start) = given.first() else {
         return Err(PoseError::Input(
             "plane ICP refinement needs a start".to_string(),
         ));
     };
-    if src.len() < 3 || tgt.len() < 3 {
+    if src.len() < 3 || target.points.len() < 3 {
         return Err(PoseError::Input(format!(
             "plane ICP refinement needs 3 points per cloud, got {} and {}",
             src.len(),
-            tgt.len()
+            target.points.len()
         )));
     }
     let keep = crate::net::ALIGNMENT_KEEP;
-    let target = rcp_geom::IcpTarget::new(tgt, true);
     let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(src), keep);
     let centroid = src
         .iter()
@@ -221,7 +229,7 @@ pub fn refine_with_plane_icp_from(
     let refined: Vec<(RigidTransform, f32)> = starts
         .par_iter()
         .map(|s| {
-            let r = rcp_geom::trimmed_icp(src, &target, *s, PLANE_ICP_ITERATIONS, keep);
+            let r = rcp_geom::trimmed_icp(src, target, *s, PLANE_ICP_ITERATIONS, keep);
             let c = cost(&r);
             (r, c)
         })
@@ -248,11 +256,15 @@ impl RcpPoseEstimator {
         iterations: usize,
     ) -> Result<RigidTransform, PoseError> {
         let network = self.pose(src, tgt, iterations)?;
+        // one index of the target serves ICP and the refinement
+        let target = rcp_geom::IcpTarget::new(tgt, true);
         let mut starts = vec![network];
-        if let Ok(r) = rcp_geom::icp(src, tgt, &rcp_geom::IcpParams::default()) {
+        let icp =
+            rcp_geom::icp_with_index(src, &target.index, tgt, &rcp_geom::IcpParams::default());
+        if let Ok(r) = icp {
             starts.push(r.transform);
         }
-        refine_with_plane_icp_from(src, tgt, &starts)
+        refine_onto(src, &target, &starts)
     }
 
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_icp`].

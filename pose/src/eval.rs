@@ -101,9 +101,8 @@ pub struct EvalReport {
     /// ICP started from the model's pose (`--refine-icp`); time = model + ICP
     pub refined: Option<Summary>,
     pub mean_refined_ms: Option<f64>,
-    /// what the refined row ran from the model's pose: `icp` or `plane` (trimmed
-    /// point-to-plane ICP)
-    pub refinement: Option<String>,
+    /// what the refined row ran after the model
+    pub refinement: Option<Refinement>,
     /// `--refine-plane`: the refinement started from ICP's pose
     pub icp_refined: Option<Summary>,
     pub mean_icp_refined_ms: Option<f64>,
@@ -138,15 +137,23 @@ pub fn evaluate(
     )
 }
 
+/// What the extra row of an evaluation runs after the model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Refinement {
+    /// point-to-point ICP (default parameters) from the model's pose (`--refine-icp`)
+    Icp,
+    /// trimmed point-to-plane ICP from the model's pose and from ICP's
+    /// ([`crate::estimator::refine_with_plane_icp_from`], what rcpd serves; `--refine-plane`);
+    /// adds a row of the same refinement from ICP's pose alone
+    Plane,
+}
+
 /// What an evaluation adds to the model and ICP rows.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct EvalOptions {
-    /// also ICP started from the model's pose (default ICP parameters otherwise), reported as
-    /// its own row
-    pub refine_icp: bool,
-    /// the extra row is trimmed point-to-plane ICP from the model's pose and from ICP's
-    /// ([`crate::estimator::refine_with_plane_icp_from`], what rcpd serves) instead
-    pub refine_plane: bool,
+    /// a refinement after the model, reported as its own row
+    pub refine: Option<Refinement>,
     /// the model's Kabsch confidences replaced by the true overlap (a diagnostic ceiling; the
     /// report says so)
     pub oracle_confidence: bool,
@@ -162,7 +169,7 @@ pub fn evaluate_with(
     opts: EvalOptions,
     mut progress: impl FnMut(usize),
 ) -> Result<EvalReport, PoseError> {
-    let refine_icp = opts.refine_icp || opts.refine_plane;
+    let plane = opts.refine == Some(Refinement::Plane);
     if let Some(dir) = pictures {
         std::fs::create_dir_all(dir).map_err(|source| PoseError::Io {
             path: dir.to_path_buf(),
@@ -190,26 +197,28 @@ pub fn evaluate_with(
             .map(|r| r.transform)
             .map_err(|e| PoseError::Input(format!("pair {name}: ICP: {e}")))?;
         let icp_ms = t.elapsed().as_secs_f64() * 1e3;
-        let refined = if refine_icp {
-            let t = Instant::now();
-            let r = if opts.refine_plane {
-                crate::estimator::refine_with_plane_icp_from(
-                    &pair.src,
-                    &pair.tgt,
-                    &[pred, icp_pose],
-                )
-            } else {
-                crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &pred)
+        let refined = match opts.refine {
+            Some(how) => {
+                let t = Instant::now();
+                let r = match how {
+                    Refinement::Plane => crate::estimator::refine_with_plane_icp_from(
+                        &pair.src,
+                        &pair.tgt,
+                        &[pred, icp_pose],
+                    ),
+                    Refinement::Icp => {
+                        crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &pred)
+                    }
+                }
+                .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
+                Some((
+                    pair_errors(&r, &truth),
+                    model_ms + t.elapsed().as_secs_f64() * 1e3,
+                ))
             }
-            .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
-            Some((
-                pair_errors(&r, &truth),
-                model_ms + t.elapsed().as_secs_f64() * 1e3,
-            ))
-        } else {
-            None
+            None => None,
         };
-        let icp_refined = if opts.refine_plane {
+        let icp_refined = if plane {
             let t = Instant::now();
             let r = crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &icp_pose)
                 .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
@@ -250,12 +259,16 @@ pub fn evaluate_with(
         icp: summarise(&results.iter().map(|r| r.icp).collect::<Vec<_>>()),
         mean_model_ms: results.iter().map(|r| r.model_ms).sum::<f64>() / n,
         mean_icp_ms: results.iter().map(|r| r.icp_ms).sum::<f64>() / n,
-        refined: refine_icp
+        refined: opts
+            .refine
+            .is_some()
             .then(|| summarise(&results.iter().filter_map(|r| r.refined).collect::<Vec<_>>())),
-        mean_refined_ms: refine_icp
+        mean_refined_ms: opts
+            .refine
+            .is_some()
             .then(|| results.iter().filter_map(|r| r.refined_ms).sum::<f64>() / n),
-        refinement: refine_icp.then(|| if opts.refine_plane { "plane" } else { "icp" }.to_string()),
-        icp_refined: opts.refine_plane.then(|| {
+        refinement: opts.refine,
+        icp_refined: plane.then(|| {
             summarise(
                 &results
                     .iter()
@@ -263,8 +276,7 @@ pub fn evaluate_with(
                     .collect::<Vec<_>>(),
             )
         }),
-        mean_icp_refined_ms: opts
-            .refine_plane
+        mean_icp_refined_ms: plane
             .then(|| results.iter().filter_map(|r| r.icp_refined_ms).sum::<f64>() / n),
         per_iteration: per_iteration.iter().map(|e| summarise(e)).collect(),
         pairs: results,
@@ -315,7 +327,7 @@ pub fn format_table(r: &EvalReport) -> String {
     out += &row("RCP pose", &r.model, r.mean_model_ms);
     out += &row("ICP (identity start)", &r.icp, r.mean_icp_ms);
     if let (Some(s), Some(ms)) = (&r.refined, r.mean_refined_ms) {
-        let name = if r.refinement.as_deref() == Some("plane") {
+        let name = if r.refinement == Some(Refinement::Plane) {
             "RCP pose + trimmed point-to-plane ICP from it and from ICP's pose (served)"
         } else {
             "RCP pose + ICP (ICP from the model's pose)"
@@ -468,8 +480,13 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
         args.iterations,
         args.pictures.as_deref(),
         EvalOptions {
-            refine_icp: args.refine_icp,
-            refine_plane: args.refine_plane,
+            refine: if args.refine_plane {
+                Some(Refinement::Plane)
+            } else if args.refine_icp {
+                Some(Refinement::Icp)
+            } else {
+                None
+            },
             oracle_confidence: args.oracle_confidence,
         },
         |i| bar.set_position(i as u64),
@@ -523,15 +540,14 @@ mod tests {
             1,
             None,
             EvalOptions {
-                refine_icp: true,
-                refine_plane: false,
+                refine: Some(Refinement::Icp),
                 oracle_confidence: false,
             },
             |_| {},
         )
         .unwrap();
         assert!(format_table(&rr).contains("RCP pose + ICP"));
-        assert_eq!(rr.refinement.as_deref(), Some("icp"));
+        assert_eq!(rr.refinement, Some(Refinement::Icp));
         for (p, (_, pair)) in rr.pairs.iter().zip(&back) {
             let start = rcp_geom::RigidTransform::from_matrix(
                 &rcp_geom::nalgebra::Matrix4::from_fn(|i, j| p.model_pose[i][j]),
@@ -550,13 +566,13 @@ mod tests {
             1,
             None,
             EvalOptions {
-                refine_plane: true,
+                refine: Some(Refinement::Plane),
                 ..EvalOptions::default()
             },
             |_| {},
         )
         .unwrap();
-        assert_eq!(rp.refinement.as_deref(), Some("plane"));
+        assert_eq!(rp.refinement, Some(Refinement::Plane));
         assert!(format_table(&rp).contains("trimmed point-to-plane"));
         assert!(format_table(&rp).contains("no network"));
         assert_eq!(rp.icp_refined.unwrap().pairs, 2);
@@ -606,8 +622,7 @@ mod tests {
             1,
             None,
             EvalOptions {
-                refine_icp: false,
-                refine_plane: false,
+                refine: None,
                 oracle_confidence: true,
             },
             |_| {},

@@ -280,9 +280,7 @@ pub const ALIGNMENT_KEEP: f64 = 0.7;
 pub fn trimmed_alignment_cost(moved: &[[f32; 3]], tgt: &GridIndex) -> f32 {
     let (_, d2) = tgt.knn(moved, 1);
     let mut d: Vec<f32> = d2.iter().map(|x| x.sqrt()).collect();
-    d.sort_by(f32::total_cmp);
-    let n = ((d.len() as f64 * ALIGNMENT_KEEP).ceil() as usize).clamp(1, d.len().max(1));
-    d[..n.min(d.len())].iter().sum::<f32>() / n as f32
+    rcp_geom::trimmed_mean(&mut d, ALIGNMENT_KEEP)
 }
 
 /// `x -> R (x - c) + c + t`: the motion `(R, t)` with its rotation about `c [1, 3]`.

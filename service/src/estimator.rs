@@ -154,15 +154,9 @@ pub struct EstimatorOptions {
 impl EstimatorOptions {
     /// The patch refinement's settings, None when flow is served unrefined.
     pub fn flow_refine_params(&self) -> Option<rcp_geom::PatchRefineParams> {
-        let defaults = rcp_geom::PatchRefineParams::default();
-        (self.flow_refine == FlowRefine::Patches).then_some(rcp_geom::PatchRefineParams {
+        (self.flow_refine == FlowRefine::Patches).then(|| rcp_geom::PatchRefineParams {
             merge_rounds: self.flow_refine_merge_rounds,
-            merge_distance: if self.flow_refine_merge_rounds == 0 {
-                0.0
-            } else {
-                defaults.merge_distance
-            },
-            ..defaults
+            ..rcp_geom::PatchRefineParams::default()
         })
     }
 }
@@ -224,10 +218,12 @@ mod tests {
             options(FlowRefine::Patches, defaults.merge_rounds).flow_refine_params(),
             Some(defaults.clone())
         );
+        // 0 rounds: no body merge (rcp_geom's `merge_rounds`; the refine tests check that it
+        // gives the same flow as no merge distance)
         let cheapest = options(FlowRefine::Patches, 0)
             .flow_refine_params()
             .unwrap();
-        assert_eq!(cheapest.merge_distance, 0.0);
+        assert_eq!(cheapest.merge_rounds, 0);
         let one = options(FlowRefine::Patches, 1)
             .flow_refine_params()
             .unwrap();

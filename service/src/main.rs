@@ -41,21 +41,21 @@ struct Args {
     pose_weights: Option<PathBuf>,
     /// What follows the scene-flow network for `flow` requests with `--estimator rcp`:
     /// `patches` fits patches of the source, moved by the network's flow, onto the target by
-    /// trimmed ICP (piecewise-rigid refinement, ~0.1-0.3 s for 8192 points); `none` returns the
-    /// network's flow as it is.
+    /// trimmed ICP (piecewise-rigid refinement, 1.3-1.4 s per 8192-point pair on one thread;
+    /// BENCHMARKS.md, session 7); `none` returns the network's flow as it is.
     #[arg(long, value_enum, default_value_t = FlowRefine::Patches)]
     flow_refine: FlowRefine,
     /// Body-merge rounds of `--flow-refine patches`: after the patch passes, adjacent patches
     /// that move alike are fitted as one rigid body, then one more pass and merge per round.
-    /// 3 (default) is the most accurate measured, 0 the cheapest (about 0.55 against 1.3 s
-    /// per 8192-point pair on one thread; BENCHMARKS.md, session 7).
+    /// 3 (default) is the most accurate measured, 0 (no merge) the cheapest (0.54 against 1.31 s
+    /// per things-like 8192-point pair on one thread; BENCHMARKS.md, session 7).
     #[arg(long, default_value_t = rcp_geom::PatchRefineParams::default().merge_rounds as u8,
           value_parser = clap::value_parser!(u8).range(0..=8))]
     flow_refine_merge_rounds: u8,
     /// What follows the registration network for `pose` requests with `--estimator rcp`:
     /// `plane` runs trimmed point-to-plane ICP from its pose, from point-to-point ICP's and from
-    /// 12 turns of each, and keeps the best-aligned result; `icp` refines it with plain point-to-point ICP; `none` returns
-    /// it as is.
+    /// 12 turns of each, and keeps the best-aligned result; `icp` refines it with plain
+    /// point-to-point ICP; `none` returns it as is.
     #[arg(long, value_enum, default_value_t = PoseRefine::Plane)]
     pose_refine: PoseRefine,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from

@@ -102,7 +102,7 @@ struct Args {
     /// Share of each patch's nearest matches that refinement fits.
     #[arg(long, default_value_t = PatchRefineParams::default().keep)]
     refine_keep: f64,
-    /// Refinement rounds.
+    /// Refinement passes before the first body merge.
     #[arg(long, default_value_t = PatchRefineParams::default().passes)]
     refine_passes: usize,
     /// Robustness check: add Gaussian noise of this standard deviation (metres, seeded) to every
@@ -119,7 +119,7 @@ struct Args {
     /// Refinement: fit adjacent patches whose motions agree within this as one body (metres).
     #[arg(long, default_value_t = PatchRefineParams::default().merge_distance)]
     refine_merge_distance: f32,
-    /// Refinement: body merges, each after one more pass.
+    /// Refinement: body merges, each after one more pass (0: no merge).
     #[arg(long, default_value_t = PatchRefineParams::default().merge_rounds)]
     refine_merge_rounds: usize,
     #[arg(long)]
