@@ -157,19 +157,59 @@ pub const PLANE_ICP_ITERATIONS: usize = 30;
 
 /// Angles (degrees) by which [`refine_with_plane_icp`] also turns its start, about each axis
 /// through the source's centroid, both ways. Measured on 30 selection pairs (seed 3000000,
-/// shipped weights, 7 iterations), mean Error(R): no restarts 11.6 deg, 30 5.5, 40 2.4, 45 2.5,
-/// 30 and 45 2.07; with 80 added the trimmed cost picks wrong, often symmetric, alignments
-/// (40 and 80: 19.6).
+/// shipped weights, 7 iterations, before [`NEIGHBOURHOOD_GRID_DEG`] and the rotation range),
+/// mean Error(R): no restarts 11.6 deg, 30 5.5, 40 2.4, 45 2.5, 30 and 45 2.07; with 80 added
+/// the trimmed cost picks wrong, often symmetric, alignments (40 and 80: 19.6).
 pub const RESTART_ANGLES_DEG: [f64; 2] = [30.0, 45.0];
+
+/// Per-axis angles (degrees) of the grid of rotations Rx(a) Ry(b) Rz(c) (identity left out:
+/// 26 turns) by which [`refine_with_plane_icp_from`] also turns its first start about the
+/// source's centroid: combined turns of up to 86 degrees that the single-axis restarts miss.
+/// On their own they let the trimmed cost pick symmetric alignments (mean Error(R) 12.4 and
+/// 7.0 deg on the selection splits); with [`ROTATION_RANGE_SLACK_DEG`] they are what lowers it.
+pub const NEIGHBOURHOOD_GRID_DEG: [f64; 3] = [-45.0, 0.0, 45.0];
+
+/// How far (degrees) a refined pose's per-axis rotation angles may exceed the range the
+/// shipped weights were trained on (rcp-sim's protocol: up to `max_angle_deg` = 45 about each
+/// axis, Rx Ry Rz) and still compete: beyond it, a pose wins only when no candidate lies
+/// within. A wider search finds symmetric alignments (often a half turn away) that the trimmed
+/// cost prefers on partial clouds; they lie outside the range the network answers in. Slacks
+/// of 5, 10 and 20 gave the same figures on both selection splits. A client's pair turned
+/// beyond the range gets a pose inside it whenever one is found.
+pub const ROTATION_RANGE_SLACK_DEG: f64 = 10.0;
+
+/// The largest per-axis angle (degrees) of `r` read as Rx(a) Ry(b) Rz(c), the composition of
+/// rcp-sim's protocol.
+pub fn largest_axis_angle_deg(r: &UnitQuaternion<f64>) -> f64 {
+    // nalgebra reads R = Rz(yaw) Ry(pitch) Rx(roll); the inverse of Rx(a) Ry(b) Rz(c) is
+    // Rz(-c) Ry(-b) Rx(-a)
+    let (a, b, c) = r.inverse().euler_angles();
+    a.abs().max(b.abs()).max(c.abs()).to_degrees()
+}
+
+/// Index of the lowest cost among `candidates` (pose, cost) whose rotation lies within
+/// `range_deg` per axis ([`largest_axis_angle_deg`]); of the lowest overall when none does.
+/// None when empty.
+fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) -> Option<usize> {
+    let inside = |i: &usize| largest_axis_angle_deg(&candidates[*i].0.rotation) <= range_deg;
+    let lowest = |ok: &dyn Fn(&usize) -> bool| {
+        (0..candidates.len())
+            .filter(ok)
+            .min_by(|&i, &j| candidates[i].1.total_cmp(&candidates[j].1))
+    };
+    lowest(&inside).or_else(|| lowest(&|_| true))
+}
 
 /// Trimmed point-to-plane ICP from the network's pose, with restarts around it.
 ///
 /// Each alternation of `rcp_geom::trimmed_icp` fits the nearest [`crate::net::ALIGNMENT_KEEP`]
 /// share of the matches along the target's normals, so the part of the source the target
 /// lacks (the protocol keeps 70 % of each cloud) does not pull the pose, and the clouds can
-/// slide along their surfaces. It runs from `start` and from `start` turned by each of
-/// [`RESTART_ANGLES_DEG`] about each axis (12 more starts, in parallel) and answers with the
-/// pose of the lowest trimmed alignment cost, `start` itself included.
+/// slide along their surfaces. It runs from `start`, from `start` turned by each of
+/// [`RESTART_ANGLES_DEG`] about each axis (12 starts) and by each rotation of
+/// [`NEIGHBOURHOOD_GRID_DEG`] (26 starts), in parallel, and answers with the pose of the lowest
+/// trimmed alignment cost, `start` itself included, among those within the trained rotation
+/// range ([`ROTATION_RANGE_SLACK_DEG`]).
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -178,8 +218,10 @@ pub fn refine_with_plane_icp(
     refine_with_plane_icp_from(src, tgt, std::slice::from_ref(start))
 }
 
-/// [`refine_with_plane_icp`] from several starts (each with its turns); the lowest trimmed
-/// alignment cost over all of them wins (the first start, unrefined, included).
+/// [`refine_with_plane_icp`] from several starts, each with its [`RESTART_ANGLES_DEG`] turns,
+/// the first also with its [`NEIGHBOURHOOD_GRID_DEG`] turns (2 starts: 52 refinements); the
+/// lowest trimmed alignment cost within the trained rotation range wins (the first start,
+/// unrefined, included).
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -213,42 +255,53 @@ fn refine_onto(
         .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
         .sum::<Vector3<f64>>()
         / src.len() as f64;
+    // the source turned about its centroid, then moved by the start
+    let turned = |g: &RigidTransform, turn: UnitQuaternion<f64>| {
+        g.compose(&RigidTransform::new(turn, centroid - turn * centroid))
+    };
     let mut starts = given.to_vec();
     for g in given {
         for angle in RESTART_ANGLES_DEG {
             for axis in [Vector3::x(), Vector3::y(), Vector3::z()] {
                 for sign in [-1.0, 1.0] {
                     let turn = UnitQuaternion::from_scaled_axis(axis * (sign * angle.to_radians()));
-                    // the source turned about its centroid, then moved by the start
-                    let about_centroid = RigidTransform::new(turn, centroid - turn * centroid);
-                    starts.push(g.compose(&about_centroid));
+                    starts.push(turned(g, turn));
                 }
             }
         }
     }
-    let refined: Vec<(RigidTransform, f32)> = starts
-        .par_iter()
-        .map(|s| {
-            let r = rcp_geom::trimmed_icp(src, target, *s, PLANE_ICP_ITERATIONS, keep);
-            let c = cost(&r);
-            (r, c)
-        })
-        .collect();
-    let mut best = (*start, cost(start));
-    for (r, c) in refined {
-        if c < best.1 {
-            best = (r, c);
+    for a in NEIGHBOURHOOD_GRID_DEG {
+        for b in NEIGHBOURHOOD_GRID_DEG {
+            for c in NEIGHBOURHOOD_GRID_DEG {
+                let turn = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), a.to_radians())
+                    * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), b.to_radians())
+                    * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), c.to_radians());
+                if turn.angle() > 0.0 {
+                    starts.push(turned(start, turn));
+                }
+            }
         }
     }
-    Ok(best.0)
+    let mut candidates = vec![(*start, cost(start))];
+    candidates.par_extend(starts.par_iter().map(|s| {
+        let r = rcp_geom::trimmed_icp(src, target, *s, PLANE_ICP_ITERATIONS, keep);
+        (r, cost(&r))
+    }));
+    let range = rcp_sim::PoseConfig::default().max_angle_deg + ROTATION_RANGE_SLACK_DEG;
+    let best = lowest_cost_in_range(&candidates, range).expect("the start is a candidate");
+    Ok(candidates[best].0)
 }
 
 impl RcpPoseEstimator {
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp_from`] its pose and from
     /// the pose of point-to-point ICP from identity (when ICP finds one). Measured on two
-    /// selection splits of 30 pairs (seeds 3000000 and 5000000, 7 iterations), mean Error(R):
-    /// from the network's pose alone 2.07 and 2.81 deg, from ICP's alone 7.08 and 8.50, from
-    /// both 1.64 and 1.66.
+    /// selection splits of 30 pairs (seeds 3000000 and 5000000, 7 iterations), mean Error(R)
+    /// with the single-axis restarts only (session 7): from the network's pose alone 2.07 and
+    /// 2.81 deg, from ICP's alone 7.08 and 8.50, from both 1.64 and 1.66 (Error(t) 0.043 and
+    /// 0.044, 2 and 1 pairs over 5 deg); with the [`NEIGHBOURHOOD_GRID_DEG`] turns and the
+    /// rotation range ([`ROTATION_RANGE_SLACK_DEG`]) 0.77 and 1.18 (Error(t) 0.022 and 0.050,
+    /// none over 5 deg; grids of 30, 60 and 5 levels to 45 gave 1.60 and 1.04, 0.92 and 1.13,
+    /// 0.87 and 1.07). `cargo build --release -p rcp-pose --example pose_search`.
     pub fn pose_refined_by_plane_icp(
         &self,
         src: &[[f32; 3]],
@@ -282,6 +335,40 @@ impl RcpPoseEstimator {
 mod tests {
     use super::*;
     use rcp_sim::{ShapeSplit, generate_pose_pair};
+
+    fn rxyz(a: f64, b: f64, c: f64) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), a.to_radians())
+            * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), b.to_radians())
+            * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), c.to_radians())
+    }
+
+    #[test]
+    fn largest_axis_angle_reads_the_protocols_composition() {
+        for (a, b, c) in [(10.0, -44.0, 30.0), (-50.0, 5.0, 20.0), (0.0, 0.0, -45.0)] {
+            let want = f64::max(f64::abs(a), f64::max(f64::abs(b), f64::abs(c)));
+            let got = largest_axis_angle_deg(&rxyz(a, b, c));
+            assert!((got - want).abs() < 1e-9, "{a} {b} {c}: {got}");
+        }
+        // a half turn is outside any range the protocol draws from
+        assert!(largest_axis_angle_deg(&rxyz(0.0, 0.0, 180.0)) > 170.0);
+    }
+
+    #[test]
+    fn a_cheaper_pose_outside_the_rotation_range_loses_unless_none_is_inside() {
+        let pose = |r| RigidTransform::new(r, Vector3::zeros());
+        let near = (pose(rxyz(20.0, 0.0, 0.0)), 0.03);
+        let flipped = (pose(rxyz(0.0, 0.0, 170.0)), 0.02);
+        let range = 55.0;
+        assert_eq!(lowest_cost_in_range(&[flipped, near], range), Some(1));
+        let also_near = (pose(rxyz(0.0, -50.0, 10.0)), 0.025);
+        assert_eq!(
+            lowest_cost_in_range(&[flipped, near, also_near], range),
+            Some(2)
+        );
+        let far = (pose(rxyz(90.0, 0.0, 0.0)), 0.04);
+        assert_eq!(lowest_cost_in_range(&[far, flipped], range), Some(1));
+        assert_eq!(lowest_cost_in_range(&[], range), None);
+    }
 
     #[test]
     fn batch_norm_mode_is_switchable_and_used() {
