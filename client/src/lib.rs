@@ -131,6 +131,26 @@ impl DaemonInfo {
     }
 }
 
+/// Whether the daemon refines its estimator's first answer for this request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Refinement {
+    /// What the daemon was started with (`rcpd --flow-refine` / `--pose-refine`).
+    #[default]
+    AsServed,
+    /// The first estimate alone ([`rcp_proto::flags::SKIP_REFINEMENT`]): for the rcp
+    /// estimator about half the latency of a refined flow, at a few times its error.
+    Skip,
+}
+
+impl Refinement {
+    fn flags(self) -> u16 {
+        match self {
+            Refinement::AsServed => 0,
+            Refinement::Skip => rcp_proto::flags::SKIP_REFINEMENT,
+        }
+    }
+}
+
 /// Scene flow for every source point.
 #[derive(Debug, Clone)]
 pub struct Flow {
@@ -138,6 +158,8 @@ pub struct Flow {
     /// The rigid motion behind the flow, when the estimator has one (ICP does).
     pub transform: RigidTransform,
     pub iterations: u32,
+    /// The daemon refined the estimator's first answer.
+    pub refined: bool,
     pub timings: StageTimings,
     /// Client-side time from loaning the request to holding the response.
     pub round_trip: Duration,
@@ -151,6 +173,8 @@ pub struct Pose {
     /// Fit residual (metres) if the estimator reports one.
     pub residual: Option<f64>,
     pub iterations: u32,
+    /// The daemon refined the estimator's first answer.
+    pub refined: bool,
     pub timings: StageTimings,
     pub round_trip: Duration,
     pub request_id: u64,
@@ -329,38 +353,62 @@ impl Client {
         Ok(self.call_header_only(Task::Stats)?.header().stats)
     }
 
-    /// Scene flow of every source point.
+    /// Scene flow of every source point, refined as the daemon serves it.
     pub fn flow(
         &mut self,
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         iterations: u16,
     ) -> Result<Flow, ClientError> {
-        let reply = self.copy_and_send(Task::Flow, source, target, iterations)?;
+        self.flow_with(source, target, iterations, Refinement::AsServed)
+    }
+
+    /// [`Client::flow`] with the refinement chosen for this request.
+    pub fn flow_with(
+        &mut self,
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        iterations: u16,
+        refinement: Refinement,
+    ) -> Result<Flow, ClientError> {
+        let reply = self.copy_and_send(Task::Flow, source, target, iterations, refinement)?;
         let h = *reply.header();
         Ok(Flow {
             vectors: reply.flow().to_vec(),
             transform: header_transform(&h),
             iterations: h.iterations,
+            refined: h.flags & rcp_proto::response_flags::REFINED != 0,
             timings: h.timings,
             round_trip: reply.round_trip,
             request_id: h.request_id,
         })
     }
 
-    /// Rigid transform mapping `source` onto `target`.
+    /// Rigid transform mapping `source` onto `target`, refined as the daemon serves it.
     pub fn pose(
         &mut self,
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         iterations: u16,
     ) -> Result<Pose, ClientError> {
-        let reply = self.copy_and_send(Task::Pose, source, target, iterations)?;
+        self.pose_with(source, target, iterations, Refinement::AsServed)
+    }
+
+    /// [`Client::pose`] with the refinement chosen for this request.
+    pub fn pose_with(
+        &mut self,
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        iterations: u16,
+        refinement: Refinement,
+    ) -> Result<Pose, ClientError> {
+        let reply = self.copy_and_send(Task::Pose, source, target, iterations, refinement)?;
         let h = reply.header();
         Ok(Pose {
             transform: header_transform(h),
             residual: (h.residual >= 0.0).then_some(h.residual),
             iterations: h.iterations,
+            refined: h.flags & rcp_proto::response_flags::REFINED != 0,
             timings: h.timings,
             round_trip: reply.round_trip,
             request_id: h.request_id,
@@ -376,9 +424,27 @@ impl Client {
         target_points: usize,
         iterations: u16,
     ) -> Result<LoanedRequest<'_>, ClientError> {
+        self.loan_with(
+            task,
+            source_points,
+            target_points,
+            iterations,
+            Refinement::AsServed,
+        )
+    }
+
+    /// [`Client::loan`] with the refinement chosen for this request.
+    pub fn loan_with(
+        &mut self,
+        task: Task,
+        source_points: usize,
+        target_points: usize,
+        iterations: u16,
+        refinement: Refinement,
+    ) -> Result<LoanedRequest<'_>, ClientError> {
         let started = Instant::now();
         self.ensure_connected()?;
-        let header = self.header(task, source_points, target_points, iterations);
+        let header = self.header(task, source_points, target_points, iterations, refinement);
         let floats = 3 * (source_points + target_points);
         let limits = self.limits();
         let shape =
@@ -431,6 +497,7 @@ impl Client {
         source_points: usize,
         target_points: usize,
         iterations: u16,
+        refinement: Refinement,
     ) -> RequestHeader {
         let id = self.next_id();
         RequestHeader {
@@ -438,6 +505,7 @@ impl Client {
             source_points: u32::try_from(source_points).unwrap_or(u32::MAX),
             target_points: u32::try_from(target_points).unwrap_or(u32::MAX),
             iterations,
+            flags: refinement.flags(),
             reply_token: self.token,
             ..RequestHeader::new(task, id)
         }
@@ -449,10 +517,11 @@ impl Client {
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         iterations: u16,
+        refinement: Refinement,
     ) -> Result<Reply, ClientError> {
         let started = Instant::now();
         self.ensure_connected()?;
-        let header = self.header(task, source.len(), target.len(), iterations);
+        let header = self.header(task, source.len(), target.len(), iterations, refinement);
         let floats = 3 * (source.len() + target.len());
         let limits = self.limits();
         rcp_proto::check_request(&header, floats, &limits).map_err(ClientError::Invalid)?;
@@ -483,7 +552,7 @@ impl Client {
     fn call_header_only(&mut self, task: Task) -> Result<Reply, ClientError> {
         let started = Instant::now();
         self.ensure_connected()?;
-        let header = self.header(task, 0, 0, 0);
+        let header = self.header(task, 0, 0, 0, Refinement::AsServed);
         let request = self.loan_raw(header, 0, |_| 0.0)?;
         let response = self.exchange(request)?;
         response

@@ -45,8 +45,22 @@ const _: () = assert!(ErrorCode::ALL.len() <= ERROR_SLOTS);
 /// Request flag bits; every other bit must be zero (a reserved bit set is refused, so a newer
 /// client cannot silently get old behaviour).
 pub mod flags {
+    /// Answer with the estimator's own first estimate, without the geometric refinement that
+    /// follows it (the rcp estimator's piecewise-rigid flow refinement or plane-ICP pose
+    /// refinement): about half the latency of a served rcp flow, at a few times its error.
+    /// Estimators without a refinement ignore it. The response says what was done
+    /// ([`super::response_flags::REFINED`]).
+    pub const SKIP_REFINEMENT: u16 = 1 << 0;
     /// All bits known to this protocol version.
-    pub const KNOWN: u16 = 0;
+    pub const KNOWN: u16 = SKIP_REFINEMENT;
+}
+
+/// Bits of [`ResponseHeader::flags`].
+pub mod response_flags {
+    /// The estimate was refined after the estimator's first answer (the daemon refines
+    /// unless started with `--flow-refine none` / `--pose-refine none` or asked not to by
+    /// [`super::flags::SKIP_REFINEMENT`]).
+    pub const REFINED: u32 = 1 << 0;
 }
 
 /// What a request asks for. Sent as a `u32`; 0 is deliberately no task so a zeroed header is
@@ -288,7 +302,8 @@ pub struct ResponseHeader {
     pub iterations: u32,
     /// Rows of the flow payload (= source points) for a flow response, else 0.
     pub flow_rows: u32,
-    pub _reserved: u32,
+    /// See [`response_flags`].
+    pub flags: u32,
     pub timings: StageTimings,
     /// Pose (and, for flow, the rigid motion the classical estimator found): unit quaternion.
     pub rotation_wxyz: [f64; 4],
@@ -310,7 +325,7 @@ impl Default for ResponseHeader {
             task: 0,
             iterations: 0,
             flow_rows: 0,
-            _reserved: 0,
+            flags: 0,
             timings: StageTimings::default(),
             rotation_wxyz: [1.0, 0.0, 0.0, 0.0],
             translation: [0.0; 3],
@@ -394,6 +409,8 @@ pub struct RequestShape {
     pub source_points: usize,
     pub target_points: usize,
     pub iterations: u16,
+    /// [`flags::SKIP_REFINEMENT`] was set.
+    pub skip_refinement: bool,
 }
 
 impl RequestShape {
@@ -463,6 +480,7 @@ pub fn check_request(
             source_points: 0,
             target_points: 0,
             iterations: 0,
+            skip_refinement: false,
         });
     }
     if header.iterations > MAX_ITERATIONS {
@@ -499,6 +517,7 @@ pub fn check_request(
         source_points: header.source_points as usize,
         target_points: header.target_points as usize,
         iterations: header.iterations,
+        skip_refinement: header.flags & flags::SKIP_REFINEMENT != 0,
     };
     if payload_floats != shape.payload_floats() {
         return Err(ProtoError::new(
@@ -591,6 +610,23 @@ mod tests {
         assert_eq!(shape.task, Task::Flow);
         assert_eq!((shape.source_points, shape.target_points), (4, 5));
         assert_eq!(shape.response_floats(), 12);
+        assert!(!shape.skip_refinement);
+    }
+
+    #[test]
+    fn the_skip_refinement_bit_reaches_the_shape_and_no_other_bit_is_known() {
+        let mut h = flow_header(4, 5);
+        h.flags = flags::SKIP_REFINEMENT;
+        assert!(
+            check_request(&h, 27, &Limits::default())
+                .unwrap()
+                .skip_refinement
+        );
+        h.flags = flags::SKIP_REFINEMENT | 1 << 1;
+        assert_eq!(
+            code(check_request(&h, 27, &Limits::default())),
+            ErrorCode::UnknownFlags
+        );
     }
 
     #[test]

@@ -685,9 +685,18 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: &rayon::Thre
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match shape.task {
         Task::Flow => {
             let (out, _) = loan.payload_mut().as_chunks_mut::<3>();
-            pool.install(|| estimator.flow(source, target, shape.iterations, out))
+            pool.install(|| {
+                estimator.flow(
+                    source,
+                    target,
+                    shape.iterations,
+                    !shape.skip_refinement,
+                    out,
+                )
+            })
         }
-        _ => pool.install(|| estimator.pose(source, target, shape.iterations)),
+        _ => pool
+            .install(|| estimator.pose(source, target, shape.iterations, !shape.skip_refinement)),
     }));
     let failure = match result {
         Ok(Ok(estimate)) => match non_finite_part(shape.task, loan.payload(), &estimate) {
@@ -715,6 +724,9 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: &rayon::Thre
         response.translation = [t.translation.x, t.translation.y, t.translation.z];
     }
     response.iterations = estimate.iterations;
+    if estimate.refined {
+        response.flags |= rcp_proto::response_flags::REFINED;
+    }
     response.residual = estimate.residual.unwrap_or(-1.0);
     response.flow_rows = if shape.task == Task::Flow {
         shape.source_points as u32

@@ -22,6 +22,8 @@ pub struct Estimate {
     pub preprocess: Duration,
     /// Time spent in the estimator proper.
     pub model: Duration,
+    /// A refinement ran after the estimator's first answer.
+    pub refined: bool,
 }
 
 /// An estimator could not answer for this input; the message names the reason.
@@ -47,21 +49,26 @@ pub trait Estimator: Send + Sync {
     }
 
     /// Scene flow: writes one vector per source point into `out` (`out.len() == source.len()`),
-    /// which is the response buffer in shared memory.
+    /// which is the response buffer in shared memory. `refine: false` asks for the first
+    /// estimate only (the request's `SKIP_REFINEMENT` flag); estimators without a refinement
+    /// ignore it.
     fn flow(
         &self,
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         iterations: u16,
+        refine: bool,
         out: &mut [[f32; 3]],
     ) -> Result<Estimate, EstimatorError>;
 
-    /// Rigid pose: the returned estimate's `transform` must be `Some`.
+    /// Rigid pose: the returned estimate's `transform` must be `Some`. `refine` as for
+    /// [`Estimator::flow`].
     fn pose(
         &self,
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         iterations: u16,
+        refine: bool,
     ) -> Result<Estimate, EstimatorError>;
 
     /// Runs once before the daemon reports ready, so the first request does not pay for lazy
@@ -73,9 +80,10 @@ pub trait Estimator: Send + Sync {
             &source,
             &target,
             rcp_proto::DEFAULT_FLOW_ITERATIONS,
+            true,
             &mut out,
         )?;
-        self.pose(&source, &target, rcp_proto::DEFAULT_FLOW_ITERATIONS)?;
+        self.pose(&source, &target, rcp_proto::DEFAULT_FLOW_ITERATIONS, true)?;
         Ok(())
     }
 }

@@ -62,6 +62,7 @@ impl IcpEstimator {
                 residual: None,
                 preprocess,
                 model: Duration::ZERO,
+                refined: false,
             });
         };
         let params = IcpParams {
@@ -78,6 +79,7 @@ impl IcpEstimator {
             residual: Some(result.rmse),
             preprocess,
             model,
+            refined: false,
         })
     }
 }
@@ -106,6 +108,7 @@ impl Estimator for IcpEstimator {
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         iterations: u16,
+        _refine: bool,
         out: &mut [[f32; 3]],
     ) -> Result<Estimate, EstimatorError> {
         let mut estimate = self.register(source, target, iterations)?;
@@ -125,6 +128,7 @@ impl Estimator for IcpEstimator {
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         iterations: u16,
+        _refine: bool,
     ) -> Result<Estimate, EstimatorError> {
         self.register(source, target, iterations)
     }
@@ -158,7 +162,7 @@ mod tests {
         let target = moved(&source, &truth);
         let est = IcpEstimator::new(IcpSettings::default());
         let mut flow = vec![[0.0; 3]; source.len()];
-        let e = est.flow(&source, &target, 7, &mut flow).unwrap();
+        let e = est.flow(&source, &target, 7, true, &mut flow).unwrap();
         let t = e.transform.unwrap();
         assert!(t.rotation.angle_to(&truth.rotation).to_degrees() < 0.1);
         assert!((t.translation - truth.translation).norm() < 1e-3);
@@ -181,7 +185,7 @@ mod tests {
         let source = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
         let target: Vec<[f32; 3]> = source.iter().map(|p| [p[0] + 2.0, p[1], p[2]]).collect();
         let e = IcpEstimator::new(IcpSettings::default())
-            .pose(&source, &target, 0)
+            .pose(&source, &target, 0, true)
             .unwrap();
         assert_eq!(e.iterations, 0);
         assert!((e.transform.unwrap().translation - Vector3::new(2.0, 0.0, 0.0)).norm() < 1e-9);
@@ -190,7 +194,7 @@ mod tests {
     #[test]
     fn too_few_points_is_an_error_not_a_panic() {
         let e = IcpEstimator::new(IcpSettings::default())
-            .pose(&[[0.0; 3]], &[[1.0; 3]], 7)
+            .pose(&[[0.0; 3]], &[[1.0; 3]], 7, true)
             .unwrap_err();
         assert!(e.0.contains("too few points"), "{e}");
     }

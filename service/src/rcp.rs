@@ -130,14 +130,16 @@ impl Estimator for RcpEstimator {
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         iterations: u16,
+        refine: bool,
         out: &mut [[f32; 3]],
     ) -> Result<Estimate, EstimatorError> {
         check_sizes(source, target)?;
+        let params = self.flow_refine.as_ref().filter(|_| refine);
         let (flow, model) = timed(|| -> Result<(), EstimatorError> {
             self.flow
                 .flow_into(source, target, iterations as usize, out)
                 .map_err(|e| EstimatorError(e.to_string()))?;
-            if let Some(params) = &self.flow_refine {
+            if let Some(params) = params {
                 let refined = refine_flow_by_patches(source, target, out, params)
                     .map_err(|e| EstimatorError(format!("flow refinement: {e}")))?;
                 out.copy_from_slice(&refined);
@@ -151,6 +153,7 @@ impl Estimator for RcpEstimator {
             residual: None,
             preprocess: std::time::Duration::ZERO,
             model,
+            refined: params.is_some(),
         })
     }
 
@@ -159,10 +162,16 @@ impl Estimator for RcpEstimator {
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         iterations: u16,
+        refine: bool,
     ) -> Result<Estimate, EstimatorError> {
         check_sizes(source, target)?;
         let iterations_net = iterations as usize;
-        let (pose, model) = timed(|| match self.pose_refine {
+        let how = if refine {
+            self.pose_refine
+        } else {
+            PoseRefine::None
+        };
+        let (pose, model) = timed(|| match how {
             PoseRefine::None => self.pose.pose(source, target, iterations_net),
             PoseRefine::Plane => {
                 self.pose
@@ -179,6 +188,7 @@ impl Estimator for RcpEstimator {
             residual: None,
             preprocess: std::time::Duration::ZERO,
             model,
+            refined: how != PoseRefine::None,
         })
     }
 }

@@ -61,6 +61,7 @@ fn estimate(transform: Option<rcp_geom::RigidTransform>) -> Estimate {
         residual: None,
         preprocess: Duration::ZERO,
         model: Duration::ZERO,
+        refined: false,
     }
 }
 
@@ -74,6 +75,7 @@ impl Estimator for Faulty {
         source: &[[f32; 3]],
         _target: &[[f32; 3]],
         _iterations: u16,
+        _refine: bool,
         out: &mut [[f32; 3]],
     ) -> Result<Estimate, EstimatorError> {
         self.act(source);
@@ -88,6 +90,7 @@ impl Estimator for Faulty {
         source: &[[f32; 3]],
         _target: &[[f32; 3]],
         _iterations: u16,
+        _refine: bool,
     ) -> Result<Estimate, EstimatorError> {
         self.act(source);
         let mut t = rcp_geom::RigidTransform::identity();

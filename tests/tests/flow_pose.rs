@@ -135,6 +135,26 @@ fn rcpctl_ping_flow_and_pose_with_files() {
     assert!(dot.abs() > 0.99999, "quaternion {q:?} vs {tq:?}");
     assert_eq!(v["matrix"].as_array().unwrap().len(), 4);
     assert!((v["translation"][0].as_f64().unwrap() - truth.translation.x).abs() < 1e-3);
+    // ICP has no refinement after it: the response says so
+    assert_eq!(v["refined"], false, "{v}");
+
+    // --no-refine is accepted (ICP ignores it) and the flow is still the true motion
+    let (ok, out, err) = rcpctl(&[
+        "flow",
+        src_s,
+        tgt_s,
+        "--no-refine",
+        "--json",
+        "--output",
+        flow_path.to_str().unwrap(),
+        "--service",
+        &service,
+    ]);
+    assert!(ok, "flow --no-refine failed: {err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["refined"], false, "{v}");
+    let flow = rcp_io::read_cloud(&flow_path).unwrap();
+    assert!(worst_flow_error(&source, &flow, &truth) < 1e-3);
 
     // A bad file: the error names the file.
     let bad = dir.path().join("bad.npy");

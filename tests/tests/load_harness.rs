@@ -114,11 +114,13 @@ fn open_loop_overload_counts_refusals_by_code_and_reads_pair_folders() {
         "0.3",
         "--input",
         dir.path().to_str().unwrap(),
+        "--no-refine",
         "--json",
         json.to_str().unwrap(),
     ]);
     assert!(ok, "rcp-load failed:\n{stdout}\n{stderr}");
     let r = read_json(&json);
+    assert_eq!(r["skip_refinement"], true, "{r}");
     assert!(r["workload"].as_str().unwrap().contains("2 pair(s)"), "{r}");
     let overloaded = r["errors_by_code"]["overloaded"].as_u64().unwrap_or(0);
     let ok_count = r["ok"].as_u64().unwrap();

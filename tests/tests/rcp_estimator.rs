@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use rcp_client::{Client, ClientError};
+use rcp_client::{Client, ClientError, Refinement};
 use rcp_geom::RigidTransform;
 use rcp_geom::nalgebra::Matrix4;
 use rcp_proto::ErrorCode;
@@ -117,13 +117,26 @@ fn epe(flow: &[[f32; 3]], truth: &[[f32; 3]]) -> f64 {
     sum / flow.len() as f64
 }
 
+/// EPE3D sums over two simulated LiDAR sweeps of the flow one rcpd serves.
+struct LidarEpe {
+    /// As served.
+    served: f64,
+    /// Asked for with `SKIP_REFINEMENT`.
+    skipped: f64,
+    zero: f64,
+    /// The responses' refined bits: as served, and skipped.
+    refined: [bool; 2],
+}
+
 /// Sums over two simulated LiDAR sweeps (ego-motion and moving cars) of the EPE3D of the flow
-/// served by an rcpd started with `args`, and of zero flow's.
-fn served_lidar_epe(name: &str, args: &[&str]) -> (f64, f64) {
+/// served by an rcpd started with `args`, of the flow it serves without refinement when asked
+/// (`Refinement::Skip`), and of zero flow's.
+fn served_lidar_epe(name: &str, args: &[&str]) -> LidarEpe {
     let service = unique_service(name);
     let _daemon = Daemon::start(&service, args);
     let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
-    let (mut model, mut zero) = (0.0, 0.0);
+    let (mut model, mut skipped, mut zero) = (0.0, 0.0, 0.0);
+    let mut refined = [true, false];
     for seed in [11u64, 12] {
         let s = rcp_sim::generate_flow_sample(rcp_sim::SceneKind::Lidar, seed);
         let rows = rcp_sim::sample_points(&s.pc1, 4096, seed);
@@ -142,20 +155,50 @@ fn served_lidar_epe(name: &str, args: &[&str]) -> (f64, f64) {
             .collect();
         let flow = client.flow(&source, &target, 7).unwrap();
         model += epe(&flow.vectors, &truth);
+        let skip = client
+            .flow_with(&source, &target, 7, Refinement::Skip)
+            .unwrap();
+        skipped += epe(&skip.vectors, &truth);
+        refined = [refined[0] && flow.refined, refined[1] || skip.refined];
         zero += epe(&vec![[0.0; 3]; truth.len()], &truth);
     }
-    (model, zero)
+    LidarEpe {
+        served: model,
+        skipped,
+        zero,
+        refined,
+    }
 }
 
 /// The served network is the trained one, not merely a finite one: on simulated LiDAR sweeps
 /// its flow is far closer to the truth than zero flow is, and the default patch refinement
-/// (`--flow-refine patches`) brings it closer still than the network alone (`none`).
+/// (`--flow-refine patches`) brings it closer still than the network alone (`none`). A
+/// request that skips the refinement gets the network alone from the default daemon, and
+/// every response says whether it was refined.
 #[test]
 fn the_default_daemon_serves_flow_that_beats_zero_flow_and_the_raw_network_on_lidar_sweeps() {
-    let (refined, zero) = served_lidar_epe("accuracy", &["--workers", "1"]);
-    let (raw, _) = served_lidar_epe("accuracy-raw", &["--workers", "1", "--flow-refine", "none"]);
+    let default = served_lidar_epe("accuracy", &["--workers", "1"]);
+    let none = served_lidar_epe("accuracy-raw", &["--workers", "1", "--flow-refine", "none"]);
+    let (refined, raw, zero) = (default.served, none.served, default.zero);
     eprintln!(
-        "EPE3D sums over 2 sweeps: served {refined:.3} m, network alone {raw:.3} m, zero flow {zero:.3} m"
+        "EPE3D sums over 2 sweeps: served {refined:.3} m, network alone {raw:.3} m (asked per request {:.3}), zero flow {zero:.3} m",
+        default.skipped
+    );
+    assert_eq!(
+        default.refined,
+        [true, false],
+        "refined bits of the default daemon"
+    );
+    assert_eq!(
+        none.refined,
+        [false, false],
+        "refined bits of --flow-refine none"
+    );
+    assert!(
+        (default.skipped - raw).abs() <= 1e-3 * raw && (none.skipped - raw).abs() <= 1e-3 * raw,
+        "skipping the refinement per request ({:.4}, {:.4}) must give the network alone ({raw:.4})",
+        default.skipped,
+        none.skipped
     );
     assert!(
         raw < 0.4 * zero,
@@ -185,8 +228,14 @@ fn pose_refine_icp_lands_on_the_true_motion_of_an_exact_copy() {
 }
 
 /// Rotation errors (degrees) of the poses an rcpd started with `args` serves for simulated
-/// ModelNet40-like validation pairs (partial crops, noise, rotations up to 45 deg per axis).
-fn served_pose_errors(name: &str, args: &[&str], seeds: &[u64]) -> Vec<f64> {
+/// ModelNet40-like validation pairs (partial crops, noise, rotations up to 45 deg per axis),
+/// asked for with `refinement`, and whether each response says it was refined.
+fn served_pose_errors(
+    name: &str,
+    args: &[&str],
+    seeds: &[u64],
+    refinement: Refinement,
+) -> Vec<(f64, bool)> {
     let service = unique_service(name);
     let _daemon = Daemon::start(&service, args);
     let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
@@ -196,8 +245,10 @@ fn served_pose_errors(name: &str, args: &[&str], seeds: &[u64]) -> Vec<f64> {
             let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, seed);
             let m = pair.transform.expect("simulated pairs know their motion");
             let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
-            let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
-            pose_error(&pose.transform, &truth).0
+            let pose = client
+                .pose_with(&pair.src, &pair.tgt, 7, refinement)
+                .unwrap();
+            (pose_error(&pose.transform, &truth).0, pose.refined)
         })
         .collect()
 }
@@ -207,14 +258,33 @@ fn served_pose_errors(name: &str, args: &[&str], seeds: &[u64]) -> Vec<f64> {
 #[test]
 fn the_default_plane_refinement_beats_the_pose_network_alone() {
     let seeds = [3_000_000u64, 3_000_003, 3_000_005, 3_000_007];
-    let refined = served_pose_errors("pose-plane", &["--workers", "1"], &seeds);
+    let default = ["--workers", "1"];
+    let refined = served_pose_errors("pose-plane", &default, &seeds, Refinement::AsServed);
     let raw = served_pose_errors(
         "pose-raw",
         &["--workers", "1", "--pose-refine", "none"],
         &seeds,
+        Refinement::AsServed,
     );
-    eprintln!("rotation errors (deg): served {refined:.2?}, network alone {raw:.2?}");
-    let (r, n) = (refined.iter().sum::<f64>(), raw.iter().sum::<f64>());
+    let skipped = served_pose_errors("pose-skip", &default, &seeds, Refinement::Skip);
+    eprintln!(
+        "rotation errors (deg) and refined bits: served {refined:.2?}, network alone {raw:.2?}, skipped per request {skipped:.2?}"
+    );
+    assert!(refined.iter().all(|e| e.1), "served poses say refined");
+    assert!(
+        raw.iter().chain(&skipped).all(|e| !e.1),
+        "unrefined poses say so"
+    );
+    for (s, n) in skipped.iter().zip(&raw) {
+        assert!(
+            (s.0 - n.0).abs() < 1e-3,
+            "a pose that skips the refinement ({:.4} deg off) is the network's ({:.4} deg)",
+            s.0,
+            n.0
+        );
+    }
+    let r = refined.iter().map(|e| e.0).sum::<f64>();
+    let n = raw.iter().map(|e| e.0).sum::<f64>();
     assert!(
         r < 0.5 * n,
         "summed rotation error served {r:.2} deg against the network alone's {n:.2} deg"

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
-use rcp_client::{Client, ClientError, ClientOptions};
+use rcp_client::{Client, ClientError, ClientOptions, Refinement};
 use rcp_proto::{ErrorCode, StageTimings};
 use serde_json::json;
 
@@ -51,6 +51,9 @@ enum Command {
         /// Write the flow here (N x 3 float32 .npy).
         #[arg(long)]
         output: Option<PathBuf>,
+        /// The network's flow alone, without the daemon's refinement: lower latency.
+        #[arg(long)]
+        no_refine: bool,
         /// Print a JSON summary instead of text.
         #[arg(long)]
         json: bool,
@@ -64,6 +67,9 @@ enum Command {
         /// Write the 4 x 4 float64 matrix here (.npy).
         #[arg(long)]
         output: Option<PathBuf>,
+        /// The network's pose alone, without the daemon's refinement: lower latency.
+        #[arg(long)]
+        no_refine: bool,
         /// Print quaternion (w, x, y, z), translation and matrix as JSON.
         #[arg(long)]
         json: bool,
@@ -122,6 +128,22 @@ fn timings_text(t: &StageTimings, round_trip: Duration) -> String {
     )
 }
 
+fn refinement(no_refine: bool) -> Refinement {
+    if no_refine {
+        Refinement::Skip
+    } else {
+        Refinement::AsServed
+    }
+}
+
+fn refined_text(refined: bool) -> &'static str {
+    if refined {
+        ", refined"
+    } else {
+        ", not refined"
+    }
+}
+
 fn run(args: &Args) -> Result<(), String> {
     match &args.command {
         Command::Ping { json } => {
@@ -173,12 +195,13 @@ fn run(args: &Args) -> Result<(), String> {
             tgt,
             iters,
             output,
+            no_refine,
             json,
         } => {
             let (source, target) = (read(src)?, read(tgt)?);
             let mut client = connect(args)?;
             let flow = client
-                .flow(&source, &target, *iters)
+                .flow_with(&source, &target, *iters, refinement(*no_refine))
                 .map_err(|e| describe(e, src, tgt))?;
             if let Some(path) = output {
                 rcp_io::write_npy_f32(path, flow.vectors.len(), 3, flow.vectors.as_flattened())
@@ -199,6 +222,7 @@ fn run(args: &Args) -> Result<(), String> {
                         "request_id": flow.request_id,
                         "points": flow.vectors.len(),
                         "iterations": flow.iterations,
+                        "refined": flow.refined,
                         "mean_flow": mean,
                         "output": output.as_ref().map(|p| p.display().to_string()),
                         "timings": timings_json(&flow.timings, flow.round_trip),
@@ -206,9 +230,10 @@ fn run(args: &Args) -> Result<(), String> {
                 );
             } else {
                 println!(
-                    "flow for {} points (iterations {}), mean ({:.4}, {:.4}, {:.4}){}; {}",
+                    "flow for {} points (iterations {}{}), mean ({:.4}, {:.4}, {:.4}){}; {}",
                     flow.vectors.len(),
                     flow.iterations,
+                    refined_text(flow.refined),
                     mean[0],
                     mean[1],
                     mean[2],
@@ -226,12 +251,13 @@ fn run(args: &Args) -> Result<(), String> {
             tgt,
             iters,
             output,
+            no_refine,
             json,
         } => {
             let (source, target) = (read(src)?, read(tgt)?);
             let mut client = connect(args)?;
             let pose = client
-                .pose(&source, &target, *iters)
+                .pose_with(&source, &target, *iters, refinement(*no_refine))
                 .map_err(|e| describe(e, src, tgt))?;
             let m = pose.transform.matrix();
             // Row-major 4 x 4 as numpy expects.
@@ -252,6 +278,7 @@ fn run(args: &Args) -> Result<(), String> {
                         "translation": [t.x, t.y, t.z],
                         "matrix": rows,
                         "iterations": pose.iterations,
+                        "refined": pose.refined,
                         "residual": pose.residual,
                         "output": output.as_ref().map(|p| p.display().to_string()),
                         "timings": timings_json(&pose.timings, pose.round_trip),
@@ -265,12 +292,13 @@ fn run(args: &Args) -> Result<(), String> {
                     );
                 }
                 println!(
-                    "rotation {:.4} deg, translation ({:.4}, {:.4}, {:.4}), iterations {}{}; {}",
+                    "rotation {:.4} deg, translation ({:.4}, {:.4}, {:.4}), iterations {}{}{}; {}",
                     pose.transform.angle_degrees(),
                     t.x,
                     t.y,
                     t.z,
                     pose.iterations,
+                    refined_text(pose.refined),
                     pose.residual
                         .map(|r| format!(", residual {r:.5} m"))
                         .unwrap_or_default(),

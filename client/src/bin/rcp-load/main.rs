@@ -70,6 +70,9 @@ struct Args {
     /// What to ask for.
     #[arg(long, value_enum, default_value_t = TaskArg::Flow)]
     task: TaskArg,
+    /// Ask for the network's answer alone, without the daemon's refinement.
+    #[arg(long)]
+    no_refine: bool,
     /// Longest wait for one answer, milliseconds; a request past it counts as a timeout.
     #[arg(long, default_value_t = 30_000)]
     timeout_ms: u64,
@@ -148,6 +151,11 @@ fn run(args: &Args) -> Result<ExitCode, String> {
             TaskArg::Pose => Task::Pose,
         },
         iterations: args.iters,
+        refinement: if args.no_refine {
+            rcp_client::Refinement::Skip
+        } else {
+            rcp_client::Refinement::AsServed
+        },
         rate: args.rate,
         warmup: Duration::from_secs_f64(args.warmup),
         duration: Duration::from_secs_f64(args.duration),

@@ -79,10 +79,15 @@ impl Report {
         };
         let _ = writeln!(
             s,
-            "rcp-load: {} client thread(s), {mode}, task {} iters {}, {workload}",
+            "rcp-load: {} client thread(s), {mode}, task {} iters {}{}, {workload}",
             plan.clients,
             plan.task.name(),
-            plan.iterations
+            plan.iterations,
+            if plan.refinement == rcp_client::Refinement::Skip {
+                " (no refinement)"
+            } else {
+                ""
+            }
         );
         let _ = writeln!(
             s,
@@ -182,6 +187,7 @@ impl Report {
             "closed_loop": plan.rate <= 0.0,
             "task": plan.task.name(),
             "iterations": plan.iterations,
+            "skip_refinement": plan.refinement == rcp_client::Refinement::Skip,
             "workload": workload,
             "warmup_s": plan.warmup.as_secs_f64(),
             "window_s": self.window_s,

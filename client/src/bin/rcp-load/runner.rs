@@ -6,7 +6,7 @@ use std::sync::{Arc, Barrier, Mutex};
 use std::time::{Duration, Instant};
 
 use hdrhistogram::Histogram;
-use rcp_client::{Client, ClientError, ClientOptions};
+use rcp_client::{Client, ClientError, ClientOptions, Refinement};
 use rcp_proto::Task;
 
 use crate::workload::Pair;
@@ -16,6 +16,8 @@ use crate::workload::Pair;
 pub struct Plan {
     pub task: Task,
     pub iterations: u16,
+    /// Whether the daemon refines each answer (`--no-refine` skips it).
+    pub refinement: Refinement,
     /// Requests per second per client; 0 = closed loop (next request as soon as one returns).
     pub rate: f64,
     pub warmup: Duration,
@@ -296,11 +298,12 @@ fn one_request(
     pair: &Pair,
 ) -> Result<(rcp_proto::StageTimings, Duration), ClientError> {
     let began = Instant::now();
-    let mut loan = client.loan(
+    let mut loan = client.loan_with(
         plan.task,
         pair.source.len(),
         pair.target.len(),
         plan.iterations,
+        plan.refinement,
     )?;
     let (source, target) = loan.clouds_mut();
     source.copy_from_slice(&pair.source);
