@@ -2,7 +2,7 @@
 //! pairs? Refines, per pair, the served starts of session 7 (the network's pose and
 //! point-to-point ICP's, each turned by ±30 and ±45 degrees about each axis), the network's
 //! pose turned by a grid of rotations (per-axis angles, the protocol's Rx Ry Rz, about the
-//! source centroid) and, with ABS_GRID=1, the same grid as absolute starts (centroids aligned);
+//! source centroid), ICP's pose turned by the same grid and, with ABS_GRID=1, the same grid as absolute starts (centroids aligned);
 //! then scores several selection rules on the same refined candidates.
 //! cargo build --release -p rcp-pose --example pose_search;
 //! target/release/examples/pose_search COUNT SEED [GRID_DEG...] (default -45 0 45)
@@ -28,6 +28,8 @@ enum Origin {
     NetGrid,
     /// an absolute grid start, refined
     Grid,
+    /// ICP's pose turned by a grid rotation, refined
+    IcpGrid,
 }
 
 impl Origin {
@@ -38,6 +40,7 @@ impl Origin {
             Origin::IcpTurn => 4,
             Origin::NetGrid => 8,
             Origin::Grid => 16,
+            Origin::IcpGrid => 32,
         }
     }
 }
@@ -150,6 +153,8 @@ fn rules(abs_grid: bool) -> Vec<Rule> {
         ("served+netgrid", SERVED | 8),
         ("net+icp+icpturns+netgrid", 1 | 4 | 8),
         ("net+icp+netgrid", 1 | 8),
+        ("served+netgrid+icpgrid", SERVED | 8 | 32),
+        ("net+icp+netgrid+icpgrid", 1 | 8 | 32),
     ];
     if abs_grid {
         pools.push(("served+grid", SERVED | 16));
@@ -237,6 +242,11 @@ fn main() -> anyhow::Result<()> {
         }
         for t in &turns {
             starts.push((turned(&network, *t, cs), Origin::NetGrid));
+        }
+        if let Some(icp) = icp {
+            for t in &turns {
+                starts.push((turned(&icp, *t, cs), Origin::IcpGrid));
+            }
         }
         if abs_grid {
             for t in grid_turns(&grid)
