@@ -5,8 +5,8 @@
 //!   things-like scene and a LiDAR sweep, 8192 points per cloud, from the shipped flow network's
 //!   7-iteration flow; its defaults, without the body merge, and point-to-point.
 //! - `refine/pose`: `rcp_pose::estimator::refine_with_plane_icp_from` (`rcpd --pose-refine
-//!   plane`: 26 starts) from the shipped pose network's 7-iteration pose and ICP's on a
-//!   2048-point validation pair.
+//!   plane`: 52 starts, the default rotation range) from the shipped pose network's
+//!   7-iteration pose and ICP's on a 2048-point validation pair.
 //!
 //! `RAYON_NUM_THREADS=1 cargo bench -p rcp-benches --bench refine` (one thread: one rcpd worker)
 
@@ -18,7 +18,7 @@ use rcp_geom::{IcpParams, icp};
 use rcp_geom::{PatchRefineParams, refine_flow_by_patches};
 use rcp_model::RcpFlowEstimator;
 use rcp_pose::RcpPoseEstimator;
-use rcp_pose::estimator::refine_with_plane_icp_from;
+use rcp_pose::estimator::{default_rotation_range_deg, refine_with_plane_icp_from};
 use rcp_sim::{SceneKind, ShapeSplit, generate_flow_sample, generate_pose_pair, sample_points};
 
 #[global_allocator]
@@ -91,8 +91,13 @@ fn pose(c: &mut Criterion) {
     ];
     let mut g = c.benchmark_group("refine/pose");
     g.sample_size(20);
-    g.bench_function("plane-26-starts/2048", |b| {
-        b.iter(|| black_box(refine_with_plane_icp_from(&pair.src, &pair.tgt, &starts)))
+    let range = default_rotation_range_deg();
+    g.bench_function("plane-52-starts/2048", |b| {
+        b.iter(|| {
+            black_box(refine_with_plane_icp_from(
+                &pair.src, &pair.tgt, &starts, range,
+            ))
+        })
     });
     g.finish();
 }

@@ -16,6 +16,8 @@ use std::path::Path;
 pub struct RcpPoseEstimator {
     net: RcpPoseNet,
     mode: Mode,
+    /// Per-axis rotation range of [`RcpPoseEstimator::pose_refined_by_plane_icp`]'s answers.
+    rotation_range_deg: f64,
 }
 
 impl RcpPoseEstimator {
@@ -25,6 +27,7 @@ impl RcpPoseEstimator {
         Ok(Self {
             net: RcpPoseNet::new(vb, &w.config)?,
             mode: w.config.inference_mode(),
+            rotation_range_deg: default_rotation_range_deg(),
         })
     }
 
@@ -40,6 +43,7 @@ impl RcpPoseEstimator {
         Ok(Self {
             net: RcpPoseNet::new(vb, cfg)?,
             mode: cfg.inference_mode(),
+            rotation_range_deg: default_rotation_range_deg(),
         })
     }
 
@@ -72,6 +76,24 @@ impl RcpPoseEstimator {
     /// Overrides the weights' [`PoseConfig::second_start`].
     pub fn set_second_start(&mut self, on: bool) {
         self.net.set_second_start(on);
+    }
+
+    /// The per-axis rotation range (degrees) within which
+    /// [`RcpPoseEstimator::pose_refined_by_plane_icp`] prefers its answer (see
+    /// [`ROTATION_RANGE_SLACK_DEG`]); 180 or more turns the preference off. Refused unless
+    /// positive and finite.
+    pub fn set_rotation_range_deg(&mut self, deg: f64) -> Result<(), PoseError> {
+        if !(deg.is_finite() && deg > 0.0) {
+            return Err(PoseError::Input(format!(
+                "rotation range {deg} deg: give a positive angle (180 = no range)"
+            )));
+        }
+        self.rotation_range_deg = deg;
+        Ok(())
+    }
+
+    pub fn rotation_range_deg(&self) -> f64 {
+        self.rotation_range_deg
     }
 
     /// The motion mapping `src` onto `tgt` after `iterations` iterations (0 = initial pose).
@@ -175,8 +197,15 @@ pub const NEIGHBOURHOOD_GRID_DEG: [f64; 3] = [-45.0, 0.0, 45.0];
 /// within. A wider search finds symmetric alignments (often a half turn away) that the trimmed
 /// cost prefers on partial clouds; they lie outside the range the network answers in. Slacks
 /// of 5, 10 and 20 gave the same figures on both selection splits. A client's pair turned
-/// beyond the range gets a pose inside it whenever one is found.
+/// beyond the range gets a pose inside it whenever one is found, unless the range is widened
+/// ([`RcpPoseEstimator::set_rotation_range_deg`], `rcpd --pose-rotation-range`).
 pub const ROTATION_RANGE_SLACK_DEG: f64 = 10.0;
+
+/// The default of [`RcpPoseEstimator::set_rotation_range_deg`]: the protocol's range (rcp-sim's
+/// `max_angle_deg`, 45) plus [`ROTATION_RANGE_SLACK_DEG`], 55 degrees.
+pub fn default_rotation_range_deg() -> f64 {
+    rcp_sim::PoseConfig::default().max_angle_deg + ROTATION_RANGE_SLACK_DEG
+}
 
 /// The largest per-axis angle (degrees) of `r` read as Rx(a) Ry(b) Rz(c), the composition of
 /// rcp-sim's protocol.
@@ -208,26 +237,29 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// slide along their surfaces. It runs from `start`, from `start` turned by each of
 /// [`RESTART_ANGLES_DEG`] about each axis (12 starts) and by each rotation of
 /// [`NEIGHBOURHOOD_GRID_DEG`] (26 starts), in parallel, and answers with the pose of the lowest
-/// trimmed alignment cost, `start` itself included, among those within the trained rotation
-/// range ([`ROTATION_RANGE_SLACK_DEG`]).
+/// trimmed alignment cost, `start` itself included, among those whose rotation lies within
+/// `range_deg` per axis ([`largest_axis_angle_deg`]; [`default_rotation_range_deg`] is the
+/// trained range with [`ROTATION_RANGE_SLACK_DEG`]), or among all when none does.
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
     start: &RigidTransform,
+    range_deg: f64,
 ) -> Result<RigidTransform, PoseError> {
-    refine_with_plane_icp_from(src, tgt, std::slice::from_ref(start))
+    refine_with_plane_icp_from(src, tgt, std::slice::from_ref(start), range_deg)
 }
 
 /// [`refine_with_plane_icp`] from several starts, each with its [`RESTART_ANGLES_DEG`] turns,
 /// the first also with its [`NEIGHBOURHOOD_GRID_DEG`] turns (2 starts: 52 refinements); the
-/// lowest trimmed alignment cost within the trained rotation range wins (the first start,
-/// unrefined, included).
+/// lowest trimmed alignment cost within `range_deg` wins (the first start, unrefined,
+/// included).
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
     given: &[RigidTransform],
+    range_deg: f64,
 ) -> Result<RigidTransform, PoseError> {
-    refine_onto(src, &rcp_geom::IcpTarget::new(tgt, true), given)
+    refine_onto(src, &rcp_geom::IcpTarget::new(tgt, true), given, range_deg)
 }
 
 /// [`refine_with_plane_icp_from`] onto an indexed target (with normals).
@@ -235,6 +267,7 @@ fn refine_onto(
     src: &[[f32; 3]],
     target: &rcp_geom::IcpTarget,
     given: &[RigidTransform],
+    range_deg: f64,
 ) -> Result<RigidTransform, PoseError> {
     let Some(start) = given.first() else {
         return Err(PoseError::Input(
@@ -287,8 +320,7 @@ fn refine_onto(
         let r = rcp_geom::trimmed_icp(src, target, *s, PLANE_ICP_ITERATIONS, keep);
         (r, cost(&r))
     }));
-    let range = rcp_sim::PoseConfig::default().max_angle_deg + ROTATION_RANGE_SLACK_DEG;
-    let best = lowest_cost_in_range(&candidates, range).expect("the start is a candidate");
+    let best = lowest_cost_in_range(&candidates, range_deg).expect("the start is a candidate");
     Ok(candidates[best].0)
 }
 
@@ -317,7 +349,7 @@ impl RcpPoseEstimator {
         if let Ok(r) = icp {
             starts.push(r.transform);
         }
-        refine_onto(src, &target, &starts)
+        refine_onto(src, &target, &starts, self.rotation_range_deg)
     }
 
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_icp`].
@@ -351,6 +383,28 @@ mod tests {
         }
         // a half turn is outside any range the protocol draws from
         assert!(largest_axis_angle_deg(&rxyz(0.0, 0.0, 180.0)) > 170.0);
+    }
+
+    /// An exact copy turned 80 degrees about z, refined from a 40-degree start: within the
+    /// default range the answer stays inside 55 degrees per axis; with the range opened to 180
+    /// the grid turns reach the true pose.
+    #[test]
+    fn the_rotation_range_bounds_the_answer_and_180_lifts_it() {
+        let src = generate_pose_pair(ShapeSplit::Validation, 11).src;
+        let truth = RigidTransform::new(rxyz(0.0, 0.0, 80.0), Vector3::new(0.1, 0.0, 0.0));
+        let tgt = truth.apply_all(&src);
+        let start = RigidTransform::new(rxyz(0.0, 0.0, 40.0), Vector3::zeros());
+        let bounded =
+            refine_with_plane_icp(&src, &tgt, &start, default_rotation_range_deg()).unwrap();
+        assert!(largest_axis_angle_deg(&bounded.rotation) <= default_rotation_range_deg());
+        let open = refine_with_plane_icp(&src, &tgt, &start, 180.0).unwrap();
+        let off = truth.inverse().compose(&open);
+        assert!(
+            off.angle_degrees() < 0.5 && off.translation.norm() < 0.01,
+            "with no range the true pose is found: {} deg, {} off",
+            off.angle_degrees(),
+            off.translation.norm()
+        );
     }
 
     #[test]

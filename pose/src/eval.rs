@@ -205,6 +205,7 @@ pub fn evaluate_with(
                         &pair.src,
                         &pair.tgt,
                         &[pred, icp_pose],
+                        est.rotation_range_deg(),
                     ),
                     Refinement::Icp => {
                         crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &pred)
@@ -220,8 +221,13 @@ pub fn evaluate_with(
         };
         let icp_refined = if plane {
             let t = Instant::now();
-            let r = crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &icp_pose)
-                .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
+            let r = crate::estimator::refine_with_plane_icp(
+                &pair.src,
+                &pair.tgt,
+                &icp_pose,
+                est.rotation_range_deg(),
+            )
+            .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
             Some((
                 pair_errors(&r, &truth),
                 icp_ms + t.elapsed().as_secs_f64() * 1e3,
@@ -394,6 +400,10 @@ pub struct EvalPoseArgs {
     /// `rcpd --pose-refine plane` serves) and report it as an extra row
     #[arg(long)]
     pub refine_plane: bool,
+    /// Per-axis rotation range (degrees) within which `--refine-plane` prefers its answer, as
+    /// `rcpd --pose-rotation-range` (default: the trained 45 + 10; 180 = no preference)
+    #[arg(long)]
+    pub rotation_range: Option<f64>,
     /// Diagnostic: replace the model's Kabsch confidences by the true overlap of each source
     /// point (needs the pairs' transforms); measures what better confidences would give
     #[arg(long)]
@@ -450,6 +460,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     if let Some(c) = args.distance_kernel {
         est.set_distance_kernel(c)?;
+    }
+    if let Some(r) = args.rotation_range {
+        est.set_rotation_range_deg(r)?;
     }
     if let Some(on) = args.point_to_plane {
         est.set_point_to_plane(on);
@@ -593,16 +606,21 @@ mod tests {
         for (p, (_, pair)) in rp.pairs.iter().zip(&back) {
             let (model, icp) = (pose_of(&p.model_pose), pose_of(&p.icp_pose));
             let truth = transform_of(pair).unwrap();
-            let both =
-                crate::estimator::refine_with_plane_icp_from(&pair.src, &pair.tgt, &[model, icp])
-                    .unwrap();
+            let range = est.rotation_range_deg();
+            let both = crate::estimator::refine_with_plane_icp_from(
+                &pair.src,
+                &pair.tgt,
+                &[model, icp],
+                range,
+            )
+            .unwrap();
             assert!(
                 close(p.refined, pair_errors(&both, &truth)),
                 "{:?}",
                 p.refined
             );
             let from_icp =
-                crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &icp).unwrap();
+                crate::estimator::refine_with_plane_icp(&pair.src, &pair.tgt, &icp, range).unwrap();
             assert!(close(p.icp_refined, pair_errors(&from_icp, &truth)));
             // the served path runs the same refinement from the same two starts
             let served = est

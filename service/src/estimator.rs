@@ -153,6 +153,8 @@ pub struct EstimatorOptions {
     pub flow_refine_merge_rounds: usize,
     /// What follows the registration network for `rcp` pose requests.
     pub pose_refine: PoseRefine,
+    /// Per-axis rotation range (degrees) the plane refinement prefers its answer in.
+    pub pose_rotation_range_deg: f64,
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
@@ -190,6 +192,7 @@ pub fn build(
             options.pose_weights.as_ref(),
             options.flow_refine_params(),
             options.pose_refine,
+            options.pose_rotation_range_deg,
             options.pose_second_start,
         )?)),
     }
@@ -213,6 +216,7 @@ mod tests {
             flow_refine,
             flow_refine_merge_rounds: rounds,
             pose_refine: PoseRefine::Plane,
+            pose_rotation_range_deg: 55.0,
             pose_second_start: None,
             icp: crate::icp::IcpSettings::default(),
         }

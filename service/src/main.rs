@@ -53,11 +53,19 @@ struct Args {
           value_parser = clap::value_parser!(u8).range(0..=8))]
     flow_refine_merge_rounds: u8,
     /// What follows the registration network for `pose` requests with `--estimator rcp`:
-    /// `plane` runs trimmed point-to-plane ICP from its pose, from point-to-point ICP's and from
-    /// 12 turns of each, and keeps the best-aligned result; `icp` refines it with plain
+    /// `plane` runs trimmed point-to-plane ICP from its pose, from point-to-point ICP's, from
+    /// 12 single-axis turns of each and 26 grid turns of the network's, and keeps the
+    /// best-aligned result within `--pose-rotation-range`; `icp` refines it with plain
     /// point-to-point ICP; `none` returns it as is.
     #[arg(long, value_enum, default_value_t = PoseRefine::Plane)]
     pose_refine: PoseRefine,
+    /// `--pose-refine plane` answers with a rotation within this many degrees about each axis
+    /// whenever one of its candidates lies there: the shipped pose network is trained up to 45
+    /// (default 55 = 45 + 10 slack); on partial clouds the alignment cost alone often prefers a
+    /// symmetric pose half a turn away. 180 = no preference, for clients whose clouds turn more.
+    #[arg(long, default_value_t = rcp_pose::estimator::default_rotation_range_deg(),
+          value_parser = rotation_degrees)]
+    pose_rotation_range: f64,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
     /// pose, at twice the cost; `false`: the network's own start only. Default: what the pose
@@ -120,6 +128,15 @@ fn cleanup_seconds(s: &str) -> Result<f64, String> {
     }
 }
 
+/// `--pose-rotation-range`: degrees in (0, 180].
+fn rotation_degrees(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v <= 180.0 => Ok(v),
+        Ok(_) => Err(format!("{s} is outside (0, 180] degrees")),
+        Err(e) => Err(format!("{s} is not a number: {e}")),
+    }
+}
+
 /// `--icp-max-distance`: a finite, positive distance in metres.
 fn positive_metres(s: &str) -> Result<f32, String> {
     match s.parse::<f32>() {
@@ -164,6 +181,7 @@ fn main() -> ExitCode {
             flow_refine: args.flow_refine,
             flow_refine_merge_rounds: usize::from(args.flow_refine_merge_rounds),
             pose_refine: args.pose_refine,
+            pose_rotation_range_deg: args.pose_rotation_range,
             pose_second_start: args.pose_second_start,
             icp: IcpSettings {
                 max_iterations: args.icp_max_iterations,
@@ -187,7 +205,7 @@ fn main() -> ExitCode {
     // What follows the networks, for an operator reading the log (the wire has no field).
     let refinements = match config.estimator {
         EstimatorKind::Rcp => format!(
-            " flow_refine={}{} pose_refine={}",
+            " flow_refine={}{} pose_refine={}{}",
             args.flow_refine
                 .to_possible_value()
                 .expect("a value")
@@ -200,7 +218,12 @@ fn main() -> ExitCode {
             args.pose_refine
                 .to_possible_value()
                 .expect("a value")
-                .get_name()
+                .get_name(),
+            if args.pose_refine == PoseRefine::Plane {
+                format!(" rotation_range={}", args.pose_rotation_range)
+            } else {
+                String::new()
+            }
         ),
         EstimatorKind::Icp => String::new(),
     };

@@ -64,6 +64,7 @@ impl RcpEstimator {
         pose_weights: Option<&PathBuf>,
         flow_refine: Option<PatchRefineParams>,
         pose_refine: PoseRefine,
+        pose_rotation_range_deg: f64,
         pose_second_start: Option<bool>,
     ) -> Result<Self, RcpLoadError> {
         let flow = match flow_weights {
@@ -85,6 +86,11 @@ impl RcpEstimator {
         if let Some(on) = pose_second_start {
             pose.set_second_start(on);
         }
+        pose.set_rotation_range_deg(pose_rotation_range_deg)
+            .map_err(|source| RcpLoadError::Pose {
+                origin: "--pose-rotation-range".to_string(),
+                source,
+            })?;
         Ok(Self {
             flow,
             pose,
@@ -206,7 +212,15 @@ mod tests {
             (Some(true), true),
             (Some(false), false),
         ] {
-            let est = RcpEstimator::load(None, None, None, PoseRefine::None, flag).unwrap();
+            let est = RcpEstimator::load(
+                None,
+                None,
+                None,
+                PoseRefine::None,
+                rcp_pose::estimator::default_rotation_range_deg(),
+                flag,
+            )
+            .unwrap();
             assert_eq!(est.pose.net().config().second_start, want, "{flag:?}");
         }
     }

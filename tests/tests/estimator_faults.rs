@@ -117,6 +117,7 @@ impl InProcess {
                 flow_refine: FlowRefine::Patches,
                 flow_refine_merge_rounds: 3,
                 pose_refine: PoseRefine::None,
+                pose_rotation_range_deg: 55.0,
                 pose_second_start: None,
                 icp: IcpSettings::default(),
             },
