@@ -8,6 +8,7 @@
 mod icp;
 mod kabsch;
 mod neighbours;
+mod objects;
 mod plane;
 mod refine;
 mod sampling;

@@ -12,6 +12,15 @@
 //! flat part of an object only the rest of the body says where along the surface it belongs.
 //! By default two more rounds of one pass and one merge follow.
 //!
+//! A patch is a small piece of surface that fits as well on a wrong surface as on the right
+//! one, so where the flow misses an object by more than ICP pulls in, the patches settle
+//! wrongly. The object search ([`PatchRefineParams::object_search`], on by default) splits
+//! the source into spatially separate pieces, fits each piece as a whole from a grid of
+//! translations around the rigid fit of its flow, runs the refinement again from those fits,
+//! and gives each piece whichever of the two refined flows places it closer to the target.
+//! Validation split (`rcp-eval --sim things --count 8 --seed 100|200 --iters 7`, session 8):
+//! EPE3D 0.052 -> 0.041 and 0.029 -> 0.025, at about twice the refinement time.
+//!
 //! Measured with the shipped flow weights on the validation split (`rcp-eval --sim things|lidar
 //! --count 8 --seed 100 --iters 7`, session 7): things-like EPE3D 0.141 m for the network
 //! alone, 0.060 with these defaults but no body merge, 0.057 with one merge round, 0.052 with
@@ -23,6 +32,7 @@
 
 use rayon::prelude::*;
 
+use crate::objects::{self, root};
 use crate::{
     GeomError, GridIndex, KnnIndex, RigidTransform, canonical_start, farthest_point_sampling,
     gather_points, kabsch, normals, point_to_plane_step, three_nn_weights,
@@ -59,6 +69,12 @@ pub struct PatchRefineParams {
     /// Body merges: the first after the passes, each later one after one more pass that starts
     /// from the merged motions (0: no merge).
     pub merge_rounds: usize,
+    /// Object search (metres; 0: off): the source is split into spatially separate pieces;
+    /// each piece of at least [`OBJECT_MIN_POINTS`] is also fitted as a whole from the
+    /// translations of the rigid fit of its flow on a grid this far each way; the refinement
+    /// runs again from those fits, and each piece keeps whichever of the two refined flows
+    /// places it closer to the target.
+    pub object_search: f32,
 }
 
 /// Neighbours of the target normals' covariance.
@@ -77,6 +93,7 @@ impl Default for PatchRefineParams {
             borrow_from: 8,
             merge_distance: 0.1,
             merge_rounds: 3,
+            object_search: 0.5,
         }
     }
 }
@@ -99,6 +116,12 @@ impl PatchRefineParams {
             return Err(GeomError::Degenerate(format!(
                 "patch refinement merge distance {} is not a distance",
                 self.merge_distance
+            )));
+        }
+        if !(self.object_search >= 0.0 && self.object_search.is_finite()) {
+            return Err(GeomError::Degenerate(format!(
+                "patch refinement object search {} is not a distance",
+                self.object_search
             )));
         }
         if !(self.keep > 0.0 && self.keep <= 1.0) {
@@ -264,10 +287,49 @@ pub fn refine_flow_by_patches(
     }
     let patches = Patches::new(src, params);
     let target = IcpTarget::new(tgt, params.point_to_plane);
+    let refined = refine_from(src, &target, flow, &patches, params);
+    if params.object_search <= 0.0 {
+        return Ok(refined);
+    }
+    let pieces = objects::separate_pieces(src, &patches.src_index);
+    let Some(restarted) = objects::searched_starts(
+        src,
+        &target,
+        flow,
+        &pieces,
+        OBJECT_MIN_POINTS,
+        params.object_search,
+        params.keep,
+    ) else {
+        return Ok(refined);
+    };
+    let alternative = refine_from(src, &target, &restarted, &patches, params);
+    Ok(objects::better_per_piece(
+        src,
+        &target,
+        refined,
+        &alternative,
+        &pieces,
+        params.keep,
+    ))
+}
+
+/// Pieces of the source with fewer points than this keep the patches' flow without an object
+/// search.
+pub const OBJECT_MIN_POINTS: usize = 64;
+
+/// The passes and body merges of [`refine_flow_by_patches`] from `flow`.
+fn refine_from(
+    src: &[[f32; 3]],
+    target: &IcpTarget,
+    flow: &[[f32; 3]],
+    patches: &Patches,
+    params: &PatchRefineParams,
+) -> Vec<[f32; 3]> {
     let mut flow = flow.to_vec();
     let mut motions = vec![None; patches.count()];
     for _ in 0..params.passes {
-        (flow, motions) = refine_pass(src, &target, &flow, &motions, &patches, params);
+        (flow, motions) = refine_pass(src, target, &flow, &motions, patches, params);
     }
     let merges = if params.merge_distance > 0.0 {
         params.merge_rounds
@@ -277,13 +339,13 @@ pub fn refine_flow_by_patches(
     for round in 0..merges {
         // each merge after the first follows one more pass
         if round > 0 {
-            (flow, motions) = refine_pass(src, &target, &flow, &motions, &patches, params);
+            (flow, motions) = refine_pass(src, target, &flow, &motions, patches, params);
         }
         let moved = moved_by(src, &flow);
-        motions = consolidate(src, &target, &moved, &motions, &patches, params);
-        flow = blend(src, &target, &moved, &motions, &patches, params);
+        motions = consolidate(src, target, &moved, &motions, patches, params);
+        flow = blend(src, target, &moved, &motions, patches, params);
     }
-    Ok(flow)
+    flow
 }
 
 /// `src` moved by `flow`.
@@ -299,15 +361,6 @@ fn moved_by(src: &[[f32; 3]], flow: &[[f32; 3]]) -> Vec<[f32; 3]> {
 /// along the plane fits equally well, and only the rest of the body says which is right.
 const MERGE_SLACK: f32 = 0.03;
 const MERGE_TOLERANCE_M: f32 = 0.0005;
-
-/// Disjoint-set root with path halving.
-fn root(parent: &mut [usize], mut i: usize) -> usize {
-    while parent[i] != i {
-        parent[i] = parent[parent[i]];
-        i = parent[i];
-    }
-    i
-}
 
 /// Rigid bodies from the patches: adjacent patches whose motions move the first one's points
 /// to within `merge_distance` of each other (mean) join one body; each body of two or more
@@ -411,6 +464,8 @@ struct Patches {
     /// Each source point's 3 nearest seeds and their inverse-distance weights.
     near: Vec<u32>,
     weights: Vec<f32>,
+    /// The source's index (also splits it into pieces for the object search).
+    src_index: KnnIndex,
 }
 
 impl Patches {
@@ -420,7 +475,8 @@ impl Patches {
             farthest_point_sampling(src, params.patches.min(src.len()), canonical_start(src));
         let seeds = gather_points(src, &seeds_idx);
         let size = params.patch_points.min(src.len());
-        let (members, _) = KnnIndex::new(src).knn(&seeds, size);
+        let src_index = KnnIndex::new(src);
+        let (members, _) = src_index.knn(&seeds, size);
         let seed_index = KnnIndex::new(&seeds);
         let (near, weights) = three_nn_weights(&seed_index, src);
         let adjacent = (params.borrow_from + 1).min(seeds.len());
@@ -433,6 +489,7 @@ impl Patches {
             adjacent,
             near,
             weights,
+            src_index,
         }
     }
 
@@ -594,6 +651,57 @@ mod tests {
                 "point to plane {point_to_plane}: EPE {before} -> {after}"
             );
         }
+    }
+
+    /// Two objects whose flow is off by a third of a metre, one of them by more than ICP pulls
+    /// in: with the object search every piece of the source ends at least as well placed as
+    /// without it (each piece keeps the better of the two refined flows), and no worse overall.
+    #[test]
+    fn the_object_search_leaves_no_piece_worse_placed() {
+        let (src, tgt, gt) = two_objects(1500);
+        let off: Vec<[f32; 3]> = gt
+            .iter()
+            .enumerate()
+            .map(|(i, g)| {
+                let d = if i < 1500 { 0.05 } else { 0.35 };
+                [g[0] + d, g[1] - d, g[2] + 0.5 * d]
+            })
+            .collect();
+        let with = PatchRefineParams {
+            patches: 64,
+            ..Default::default()
+        };
+        let without = PatchRefineParams {
+            object_search: 0.0,
+            ..with.clone()
+        };
+        let a = refine_flow_by_patches(&src, &tgt, &off, &without).unwrap();
+        let b = refine_flow_by_patches(&src, &tgt, &off, &with).unwrap();
+        let target = IcpTarget::new(&tgt, true);
+        let pieces = objects::separate_pieces(&src, &KnnIndex::new(&src));
+        for piece in &pieces {
+            let placed = |f: &[[f32; 3]]| {
+                let m: Vec<[f32; 3]> = piece
+                    .iter()
+                    .map(|&i| {
+                        let (p, v) = (src[i as usize], f[i as usize]);
+                        [p[0] + v[0], p[1] + v[1], p[2] + v[2]]
+                    })
+                    .collect();
+                target.trimmed_cost(&m, with.keep)
+            };
+            assert!(
+                placed(&b) <= placed(&a),
+                "a piece of {} points",
+                piece.len()
+            );
+        }
+        assert!(
+            epe(&b, &gt) <= epe(&a, &gt) + 1e-4,
+            "{} vs {}",
+            epe(&b, &gt),
+            epe(&a, &gt)
+        );
     }
 
     /// A floor with a bump on it, one rigid body, and a flow whose floor part slides 5 cm along

@@ -151,6 +151,8 @@ pub struct EstimatorOptions {
     pub flow_refine: FlowRefine,
     /// Body-merge rounds of the patch refinement (0: none, the cheapest).
     pub flow_refine_merge_rounds: usize,
+    /// Object-search radius of the patch refinement, metres (0: none).
+    pub flow_refine_object_search: f32,
     /// What follows the registration network for `rcp` pose requests.
     pub pose_refine: PoseRefine,
     /// Per-axis rotation range (degrees) the plane refinement prefers its answer in.
@@ -166,6 +168,7 @@ impl EstimatorOptions {
     pub fn flow_refine_params(&self) -> Option<rcp_geom::PatchRefineParams> {
         (self.flow_refine == FlowRefine::Patches).then(|| rcp_geom::PatchRefineParams {
             merge_rounds: self.flow_refine_merge_rounds,
+            object_search: self.flow_refine_object_search,
             ..rcp_geom::PatchRefineParams::default()
         })
     }
@@ -215,6 +218,7 @@ mod tests {
             pose_weights: None,
             flow_refine,
             flow_refine_merge_rounds: rounds,
+            flow_refine_object_search: 0.5,
             pose_refine: PoseRefine::Plane,
             pose_rotation_range_deg: 55.0,
             pose_second_start: None,

@@ -52,6 +52,13 @@ struct Args {
     #[arg(long, default_value_t = rcp_geom::PatchRefineParams::default().merge_rounds as u8,
           value_parser = clap::value_parser!(u8).range(0..=8))]
     flow_refine_merge_rounds: u8,
+    /// Object search of `--flow-refine patches`, metres each way (0 = off): spatially separate
+    /// pieces of the source are also fitted whole from a grid of translations around the
+    /// network's motion, for objects the network's flow misses by more than ICP pulls in; the
+    /// refinement runs again from those fits and each piece keeps the better placed result.
+    #[arg(long, default_value_t = rcp_geom::PatchRefineParams::default().object_search,
+          value_parser = search_metres)]
+    flow_refine_object_search: f32,
     /// What follows the registration network for `pose` requests with `--estimator rcp`:
     /// `plane` runs trimmed point-to-plane ICP from its pose, from point-to-point ICP's, from
     /// 12 single-axis turns of each and 26 grid turns of the network's, and keeps the
@@ -128,6 +135,15 @@ fn cleanup_seconds(s: &str) -> Result<f64, String> {
     }
 }
 
+/// `--flow-refine-object-search`: metres in [0, 5].
+fn search_metres(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=5.0).contains(&v) => Ok(v),
+        Ok(_) => Err(format!("{s} is outside [0, 5] metres")),
+        Err(e) => Err(format!("{s} is not a number: {e}")),
+    }
+}
+
 /// `--pose-rotation-range`: degrees in (0, 180].
 fn rotation_degrees(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
@@ -180,6 +196,7 @@ fn main() -> ExitCode {
             pose_weights: args.pose_weights.clone(),
             flow_refine: args.flow_refine,
             flow_refine_merge_rounds: usize::from(args.flow_refine_merge_rounds),
+            flow_refine_object_search: args.flow_refine_object_search,
             pose_refine: args.pose_refine,
             pose_rotation_range_deg: args.pose_rotation_range,
             pose_second_start: args.pose_second_start,
@@ -211,7 +228,10 @@ fn main() -> ExitCode {
                 .expect("a value")
                 .get_name(),
             if args.flow_refine == FlowRefine::Patches {
-                format!(" merge_rounds={}", args.flow_refine_merge_rounds)
+                format!(
+                    " merge_rounds={} object_search={}",
+                    args.flow_refine_merge_rounds, args.flow_refine_object_search
+                )
             } else {
                 String::new()
             },

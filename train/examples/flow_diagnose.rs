@@ -5,10 +5,12 @@
 //!
 //! cargo run --release -p rcp-train --example flow_diagnose -- COUNT SEED [MOTION_SCALE]
 //!
-//! Session 8, shipped weights, 8 pairs of seed 100: network 0.141, served 0.052, refinement
-//! from the true flow 0.002 (the refinement's cost has its minimum at the truth), whole
-//! objects fitted from the network's flow 0.039 (the network's start is outside ICP's basin
-//! for some near objects even with the true segmentation).
+//! Session 8, shipped weights, 8 pairs of seed 100, before the object search
+//! (`PatchRefineParams::object_search` 0): network 0.141, served 0.052, refinement from the
+//! true flow 0.002 (the refinement's cost has its minimum at the truth), whole objects fitted
+//! from the network's flow 0.039 (the network's start is outside ICP's basin for some near
+//! objects even with the true segmentation); with a grid of translations searched per true
+//! object, 0.023. That led to the object search, which finds the objects without the truth.
 use std::collections::BTreeMap;
 
 use candle_core::DType;

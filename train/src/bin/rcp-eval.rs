@@ -122,6 +122,9 @@ struct Args {
     /// Refinement: body merges, each after one more pass (0: no merge).
     #[arg(long, default_value_t = PatchRefineParams::default().merge_rounds)]
     refine_merge_rounds: usize,
+    /// Refinement: object search radius in metres (0: no object search).
+    #[arg(long, default_value_t = PatchRefineParams::default().object_search)]
+    refine_object_search: f32,
     #[arg(long)]
     json: Option<PathBuf>,
     /// Batch norms use each cloud's own statistics instead of the running ones (the default
@@ -283,6 +286,7 @@ fn eval_flow(a: Args) -> anyhow::Result<()> {
             borrow_from: a.refine_borrow_from,
             merge_distance: a.refine_merge_distance,
             merge_rounds: a.refine_merge_rounds,
+            object_search: a.refine_object_search,
             ..PatchRefineParams::default()
         }),
         pictures: a.pictures.clone(),

@@ -1,0 +1,326 @@
+//! Whole objects for the flow refinement: the source split into spatially separate pieces,
+//! and a search for the rigid motion of one piece that does not depend on ICP's basin.
+//!
+//! A patch of a few hundred points is a small piece of surface: placed anywhere on a similar
+//! surface it fits as well as in the right place, so where the network's flow is off by more
+//! than ICP pulls in, the patches settle on wrong surfaces that fit. A whole object is
+//! distinctive enough for a direct search: its translation is scored on a grid around the
+//! network's motion, and ICP runs from the best placed cells.
+
+use rayon::prelude::*;
+
+use crate::refine::{IcpTarget, trimmed_icp, trimmed_mean};
+use crate::{KnnIndex, RigidTransform};
+
+/// Neighbours each source point may link to.
+const LINK_NEIGHBOURS: usize = 8;
+
+/// A point links to those of its [`LINK_NEIGHBOURS`] nearest neighbours closer than this many
+/// times the median distance to them: the sampling density changes with depth, the gap
+/// between two objects is a jump far above it.
+const LINK_FACTOR: f32 = 2.5;
+
+/// Steps of the translation grid on each side of the start (11 per axis).
+const SEARCH_STEPS: i32 = 5;
+
+/// Points of an object that score each translation.
+const SEARCH_POINTS: usize = 128;
+
+/// Best placed translations that ICP refines.
+const SEARCH_KEEP: usize = 5;
+
+/// ICP alternations of an object fit.
+const OBJECT_ICP_ITERATIONS: usize = 30;
+
+/// Disjoint-set root with path halving.
+pub(crate) fn root(parent: &mut [usize], mut i: usize) -> usize {
+    while parent[i] != i {
+        parent[i] = parent[parent[i]];
+        i = parent[i];
+    }
+    i
+}
+
+/// The connected pieces of `points` (indices, each piece in increasing order, pieces ordered
+/// by their first index): each point is linked to its near neighbours (see [`LINK_FACTOR`]).
+pub(crate) fn separate_pieces(points: &[[f32; 3]], index: &KnnIndex) -> Vec<Vec<u32>> {
+    let k = (LINK_NEIGHBOURS + 1).min(points.len());
+    if k < 2 {
+        return (0..points.len() as u32).map(|i| vec![i]).collect();
+    }
+    let (idx, d2) = index.knn(points, k);
+    let mut parent: Vec<usize> = (0..points.len()).collect();
+    let mut d = Vec::with_capacity(k);
+    for i in 0..points.len() {
+        let row = i * k..(i + 1) * k;
+        d.clear();
+        // the first neighbour of a point is itself (or a duplicate of it)
+        d.extend(d2[row.clone()].iter().skip(1).map(|v| v.sqrt()));
+        let mut sorted = d.clone();
+        sorted.sort_by(f32::total_cmp);
+        let limit = LINK_FACTOR * sorted[sorted.len() / 2];
+        for (&j, &dist) in idx[row].iter().skip(1).zip(&d) {
+            if dist <= limit {
+                let (a, b) = (root(&mut parent, i), root(&mut parent, j as usize));
+                parent[a] = b;
+            }
+        }
+    }
+    let mut piece_of = vec![usize::MAX; points.len()];
+    let mut pieces: Vec<Vec<u32>> = Vec::new();
+    for i in 0..points.len() {
+        let r = root(&mut parent, i);
+        if piece_of[r] == usize::MAX {
+            piece_of[r] = pieces.len();
+            pieces.push(Vec::new());
+        }
+        pieces[piece_of[r]].push(i as u32);
+    }
+    pieces
+}
+
+/// The rigid motion of the body `a` onto `target`: trimmed ICP from `start` and from the
+/// [`SEARCH_KEEP`] translations of `start` on a grid of `radius` each way that best place a
+/// subsample of `a`; the best placed result (trimmed mean distance, nearest `keep` share) and
+/// its cost.
+pub(crate) fn searched_fit(
+    a: &[[f32; 3]],
+    target: &IcpTarget,
+    start: RigidTransform,
+    radius: f32,
+    keep: f64,
+) -> (RigidTransform, f32) {
+    let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(a), keep);
+    let refine = |s: RigidTransform| {
+        let r = trimmed_icp(a, target, s, OBJECT_ICP_ITERATIONS, keep);
+        (r, cost(&r))
+    };
+    let first = refine(start);
+    if radius <= 0.0 || a.is_empty() {
+        return first;
+    }
+    let stride = (a.len() / SEARCH_POINTS).max(1);
+    let sub: Vec<[f32; 3]> = a.iter().step_by(stride).map(|p| start.apply(*p)).collect();
+    let step = radius / SEARCH_STEPS as f32;
+    let axis = -SEARCH_STEPS..=SEARCH_STEPS;
+    let cells: Vec<[f32; 3]> = axis
+        .clone()
+        .flat_map(|i| {
+            let axis = axis.clone();
+            axis.clone().flat_map(move |j| {
+                axis.clone()
+                    .map(move |k| [i as f32 * step, j as f32 * step, k as f32 * step])
+            })
+        })
+        .filter(|c| *c != [0.0; 3])
+        .collect();
+    let mut scored: Vec<([f32; 3], f32)> = cells
+        .into_iter()
+        .map(|c| {
+            let mut d: Vec<f32> = sub
+                .iter()
+                .map(|p| {
+                    let q = [p[0] + c[0], p[1] + c[1], p[2] + c[2]];
+                    target.index.nearest(q).1.sqrt()
+                })
+                .collect();
+            (c, trimmed_mean(&mut d, keep))
+        })
+        .collect();
+    scored.sort_by(|x, y| x.1.total_cmp(&y.1));
+    let mut best = first;
+    for (c, _) in scored.iter().take(SEARCH_KEEP) {
+        let shift = RigidTransform::new(
+            nalgebra::UnitQuaternion::identity(),
+            nalgebra::Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64),
+        );
+        let r = refine(shift.compose(&start));
+        if r.1 < best.1 {
+            best = r;
+        }
+    }
+    best
+}
+
+/// Each piece of at least `min_points` moved by its [`searched_fit`] from the rigid fit of
+/// `flow` over it, where that places the piece closer to the target than `flow` does; None
+/// when no piece changed.
+pub(crate) fn searched_starts(
+    src: &[[f32; 3]],
+    target: &IcpTarget,
+    flow: &[[f32; 3]],
+    pieces: &[Vec<u32>],
+    min_points: usize,
+    radius: f32,
+    keep: f64,
+) -> Option<Vec<[f32; 3]>> {
+    let fits: Vec<(usize, RigidTransform)> = pieces
+        .par_iter()
+        .enumerate()
+        .filter(|(_, p)| p.len() >= min_points.max(3))
+        .filter_map(|(n, piece)| {
+            let a: Vec<[f32; 3]> = piece.iter().map(|&i| src[i as usize]).collect();
+            let b: Vec<[f32; 3]> = piece
+                .iter()
+                .map(|&i| {
+                    let (p, f) = (src[i as usize], flow[i as usize]);
+                    [p[0] + f[0], p[1] + f[1], p[2] + f[2]]
+                })
+                .collect();
+            let start = crate::kabsch(&a, &b, None).ok()?;
+            let (motion, cost) = searched_fit(&a, target, start, radius, keep);
+            (cost < target.trimmed_cost(&b, keep)).then_some((n, motion))
+        })
+        .collect();
+    if fits.is_empty() {
+        return None;
+    }
+    let mut out = flow.to_vec();
+    for (n, motion) in fits {
+        for &i in &pieces[n] {
+            let p = src[i as usize];
+            let q = motion.apply(p);
+            out[i as usize] = [q[0] - p[0], q[1] - p[1], q[2] - p[2]];
+        }
+    }
+    Some(out)
+}
+
+/// Per piece, whichever of the flows `a` and `b` places it closer to the target (trimmed mean
+/// distance; `a` on a tie).
+pub(crate) fn better_per_piece(
+    src: &[[f32; 3]],
+    target: &IcpTarget,
+    a: Vec<[f32; 3]>,
+    b: &[[f32; 3]],
+    pieces: &[Vec<u32>],
+    keep: f64,
+) -> Vec<[f32; 3]> {
+    let placed = |flow: &[[f32; 3]], piece: &[u32]| {
+        let moved: Vec<[f32; 3]> = piece
+            .iter()
+            .map(|&i| {
+                let (p, f) = (src[i as usize], flow[i as usize]);
+                [p[0] + f[0], p[1] + f[1], p[2] + f[2]]
+            })
+            .collect();
+        target.trimmed_cost(&moved, keep)
+    };
+    let take_b: Vec<bool> = pieces
+        .par_iter()
+        .map(|piece| placed(b, piece) < placed(&a, piece))
+        .collect();
+    let mut out = a;
+    for (piece, take) in pieces.iter().zip(take_b) {
+        if take {
+            for &i in piece {
+                out[i as usize] = b[i as usize];
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    /// A bumpy closed surface of `n` points centred at `centre`.
+    fn blob(n: usize, centre: [f32; 3], radius: f32) -> Vec<[f32; 3]> {
+        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+        (0..n)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+                let r = (1.0 - y * y).sqrt();
+                let th = golden * i as f32;
+                let (x, z) = (r * th.cos(), r * th.sin());
+                let s = radius * (1.0 + 0.3 * (3.0 * x).sin() * (2.0 * y).cos() + 0.2 * z);
+                [
+                    centre[0] + 1.3 * s * x,
+                    centre[1] + s * y,
+                    centre[2] + 0.8 * s * z,
+                ]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn separate_objects_are_separate_pieces_and_each_stays_whole() {
+        let mut points = blob(600, [0.0, 0.0, 5.0], 0.5);
+        points.extend(blob(400, [2.5, 0.0, 5.0], 0.4));
+        let pieces = separate_pieces(&points, &KnnIndex::new(&points));
+        let big: Vec<&Vec<u32>> = pieces.iter().filter(|p| p.len() >= 50).collect();
+        assert_eq!(
+            big.len(),
+            2,
+            "sizes {:?}",
+            pieces.iter().map(Vec::len).collect::<Vec<_>>()
+        );
+        assert!(
+            big.iter()
+                .any(|p| p.iter().all(|&i| i < 600) && p.len() >= 590)
+        );
+        assert!(
+            big.iter()
+                .any(|p| p.iter().all(|&i| i >= 600) && p.len() >= 390)
+        );
+    }
+
+    /// The target holds the moved object and, where the object started, a decoy of another
+    /// shape: ICP from the start settles on the decoy, the search finds the object.
+    #[test]
+    fn the_search_finds_an_object_moved_beyond_icps_reach() {
+        let body = blob(800, [0.0, 0.0, 4.0], 0.4);
+        let truth = RigidTransform::new(
+            UnitQuaternion::from_euler_angles(0.05, 0.08, -0.04),
+            Vector3::new(0.35, -0.2, 0.3),
+        );
+        let mut tgt = truth.apply_all(&body);
+        tgt.extend(
+            blob(800, [0.0, 0.0, 4.0], 0.45)
+                .iter()
+                .map(|p| [p[2] - 4.0, p[1], p[0] + 4.0]),
+        );
+        let target = IcpTarget::new(&tgt, true);
+        let start = RigidTransform::identity();
+        let error = |t: &RigidTransform| {
+            body.iter()
+                .map(|p| crate::squared_distance(t.apply(*p), truth.apply(*p)).sqrt())
+                .sum::<f32>()
+                / body.len() as f32
+        };
+        let (near, _) = searched_fit(&body, &target, start, 0.0, 0.9);
+        let (searched, cost) = searched_fit(&body, &target, start, 0.5, 0.9);
+        assert!(
+            error(&near) > 0.05,
+            "ICP alone should miss it here ({} m off); the test needs a harder start",
+            error(&near)
+        );
+        assert!(
+            error(&searched) < 0.01 && cost < 0.01,
+            "searched fit {} m off (cost {cost})",
+            error(&searched)
+        );
+    }
+
+    #[test]
+    fn per_piece_choice_takes_the_better_placed_flow_of_each_piece() {
+        let mut src = blob(300, [0.0, 0.0, 5.0], 0.5);
+        src.extend(blob(300, [3.0, 0.0, 5.0], 0.5));
+        let shift = [0.1f32, 0.0, 0.0];
+        let tgt: Vec<[f32; 3]> = src.iter().map(|p| [p[0] + shift[0], p[1], p[2]]).collect();
+        let target = IcpTarget::new(&tgt, false);
+        let pieces = separate_pieces(&src, &KnnIndex::new(&src));
+        // `a` right on the first object, `b` right on the second
+        let wrong = [0.0f32, 0.3, 0.0];
+        let a: Vec<[f32; 3]> = (0..600)
+            .map(|i| if i < 300 { shift } else { wrong })
+            .collect();
+        let b: Vec<[f32; 3]> = (0..600)
+            .map(|i| if i < 300 { wrong } else { shift })
+            .collect();
+        let out = better_per_piece(&src, &target, a, &b, &pieces, 0.9);
+        assert!(out.iter().all(|f| *f == shift));
+    }
+}
