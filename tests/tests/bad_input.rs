@@ -241,13 +241,14 @@ fn back_to_back_refusals_never_find_the_borrow_still_held() {
 /// and the limit, instead of a panic or a daemon that refuses every request later.
 #[test]
 fn operator_settings_out_of_range_stop_rcpd_with_their_limit() {
-    let cases: [(&[&str], i32, &[&str]); 7] = [
+    let cases: [(&[&str], i32, &[&str]); 8] = [
         // clap usage errors (status 2)
         (&["--cleanup-interval-s", "inf"], 2, &["inf", "86400"]),
         (&["--cleanup-interval-s", "0"], 2, &["(0, 86400]"]),
         (&["--icp-max-distance", "NaN"], 2, &["positive, finite"]),
         (&["--icp-max-distance=-1"], 2, &["positive, finite"]),
         (&["--pose-rotation-range", "0"], 2, &["(0, 180]"]),
+        (&["--flow-refine-object-search=-1"], 2, &["[0, 5]"]),
         (&["--pose-rotation-range", "NaN"], 2, &["(0, 180]"]),
         // settings checked against each other (status 1)
         (
