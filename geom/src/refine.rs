@@ -19,9 +19,10 @@
 //! translations around the rigid fit of its flow, runs the refinement again from those fits,
 //! and gives each piece whichever of the two refined flows places it closer to the target.
 //! Validation split (`rcp-eval --sim things --count 8 --seed 100|200 --iters 7
-//! --refine-object-search R`, session 8), EPE3D: none 0.052 and 0.029; R = 0.5 m 0.041 and
-//! 0.025; 0.8 0.039 and 0.024; 1.0 (the default) 0.039 and 0.023; 1.2 0.043 and 0.025. LiDAR
-//! sweeps (seed 100) 0.0012 with 0.5 and 1.0. It about doubles the refinement time.
+//! --refine-object-search R`, session 8), EPE3D: none 0.052 and 0.029; R = 0.5 m (the
+//! default) 0.041 and 0.025; 0.8 0.039 and 0.024; 1.0 0.039 and 0.023; 1.2 0.043 and 0.025;
+//! on 30 more pairs (`--count 30 --seed 300`) 0.5 gave 0.031 and 1.0 0.032, which decided.
+//! LiDAR sweeps (seed 100): 0.0012 with 0.5 and 1.0. It about doubles the refinement time.
 //!
 //! Measured with the shipped flow weights on the validation split (`rcp-eval --sim things|lidar
 //! --count 8 --seed 100 --iters 7`, session 7): things-like EPE3D 0.141 m for the network
@@ -95,7 +96,7 @@ impl Default for PatchRefineParams {
             borrow_from: 8,
             merge_distance: 0.1,
             merge_rounds: 3,
-            object_search: 1.0,
+            object_search: 0.5,
         }
     }
 }

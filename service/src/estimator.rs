@@ -218,7 +218,7 @@ mod tests {
             pose_weights: None,
             flow_refine,
             flow_refine_merge_rounds: rounds,
-            flow_refine_object_search: 1.0,
+            flow_refine_object_search: 0.5,
             pose_refine: PoseRefine::Plane,
             pose_rotation_range_deg: 55.0,
             pose_second_start: None,

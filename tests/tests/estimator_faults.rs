@@ -116,7 +116,7 @@ impl InProcess {
                 pose_weights: None,
                 flow_refine: FlowRefine::Patches,
                 flow_refine_merge_rounds: 3,
-                flow_refine_object_search: 1.0,
+                flow_refine_object_search: 0.5,
                 pose_refine: PoseRefine::None,
                 pose_rotation_range_deg: 55.0,
                 pose_second_start: None,
