@@ -3,7 +3,8 @@
 //!
 //! - `refine/flow`: `rcp_geom::refine_flow_by_patches` (`rcpd --flow-refine patches`) on a
 //!   things-like scene and a LiDAR sweep, 8192 points per cloud, from the shipped flow network's
-//!   7-iteration flow; its defaults, without the body merge, and point-to-point.
+//!   7-iteration flow; its defaults (object search on), without the object search (the
+//!   session-7 refinement), and without it and the body merges.
 //! - `refine/pose`: `rcp_pose::estimator::refine_with_plane_icp_from` (`rcpd --pose-refine
 //!   plane`: 52 starts, the default rotation range) from the shipped pose network's
 //!   7-iteration pose and ICP's on a 2048-point validation pair.
@@ -48,16 +49,17 @@ fn flow(c: &mut Criterion) {
     let variants = [
         ("default", PatchRefineParams::default()),
         (
-            "no-merge",
+            "no-object-search",
             PatchRefineParams {
-                merge_distance: 0.0,
+                object_search: 0.0,
                 ..Default::default()
             },
         ),
         (
-            "point-to-point",
+            "no-object-search-no-merge",
             PatchRefineParams {
-                point_to_plane: false,
+                object_search: 0.0,
+                merge_rounds: 0,
                 ..Default::default()
             },
         ),
