@@ -41,21 +41,24 @@ struct Args {
     pose_weights: Option<PathBuf>,
     /// What follows the scene-flow network for `flow` requests with `--estimator rcp`:
     /// `patches` fits patches of the source, moved by the network's flow, onto the target by
-    /// trimmed ICP (piecewise-rigid refinement, 1.3-1.4 s per 8192-point pair on one thread;
-    /// BENCHMARKS.md, session 7); `none` returns the network's flow as it is.
+    /// trimmed ICP (piecewise-rigid refinement with the object search, 2.7-3.2 s per
+    /// 8192-point pair on one thread; BENCHMARKS.md, session 8); `none` returns the network's
+    /// flow as it is.
     #[arg(long, value_enum, default_value_t = FlowRefine::Patches)]
     flow_refine: FlowRefine,
     /// Body-merge rounds of `--flow-refine patches`: after the patch passes, adjacent patches
     /// that move alike are fitted as one rigid body, then one more pass and merge per round.
-    /// 3 (default) is the most accurate measured, 0 (no merge) the cheapest (0.54 against 1.31 s
-    /// per things-like 8192-point pair on one thread; BENCHMARKS.md, session 7).
+    /// 3 (default) is the most accurate measured, 0 (no merge) the cheapest (without the object
+    /// search 0.54 against 1.06 s per things-like 8192-point pair on one thread; BENCHMARKS.md,
+    /// session 8).
     #[arg(long, default_value_t = rcp_geom::PatchRefineParams::default().merge_rounds as u8,
           value_parser = clap::value_parser!(u8).range(0..=8))]
     flow_refine_merge_rounds: u8,
     /// Object search of `--flow-refine patches`, metres each way (0 = off): spatially separate
     /// pieces of the source are also fitted whole from a grid of translations around the
     /// network's motion, for objects the network's flow misses by more than ICP pulls in; the
-    /// refinement runs again from those fits and each piece keeps the better placed result.
+    /// refinement runs again from those fits and each piece keeps the better placed result
+    /// (held-out things-like EPE3D 0.044 -> 0.034 m; 2.7 against 1.1 s per pair on one thread).
     #[arg(long, default_value_t = rcp_geom::PatchRefineParams::default().object_search,
           value_parser = search_metres)]
     flow_refine_object_search: f32,
