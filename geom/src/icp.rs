@@ -125,17 +125,7 @@ mod tests {
 
     /// A bumpy closed surface: no symmetry for ICP to slide along.
     fn blob(n: usize) -> Vec<[f32; 3]> {
-        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-        (0..n)
-            .map(|i| {
-                let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
-                let r = (1.0 - y * y).sqrt();
-                let th = golden * i as f32;
-                let (x, z) = (r * th.cos(), r * th.sin());
-                let s = 1.0 + 0.25 * (3.0 * x).sin() * (2.0 * y).cos() + 0.15 * z;
-                [1.5 * s * x, s * y, 0.8 * s * z]
-            })
-            .collect()
+        crate::test_shapes::bumpy_blob(n, [0.0; 3], 1.0, [1.5, 1.0, 0.8], [0.25, 0.15])
     }
 
     #[test]

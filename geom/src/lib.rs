@@ -55,3 +55,34 @@ pub fn squared_distance(a: [f32; 3], b: [f32; 3]) -> f32 {
     let dz = a[2] - b[2];
     dx * dx + dy * dy + dz * dz
 }
+
+/// Shapes shared by the unit tests.
+#[cfg(test)]
+pub(crate) mod test_shapes {
+    /// `n` points of a bumpy closed surface, no symmetry for ICP to slide along: a Fibonacci
+    /// sphere whose radius `scale` varies by `bumps` (amplitudes of two smooth terms),
+    /// stretched per axis by `stretch`, centred at `centre`.
+    pub fn bumpy_blob(
+        n: usize,
+        centre: [f32; 3],
+        scale: f32,
+        stretch: [f32; 3],
+        bumps: [f32; 2],
+    ) -> Vec<[f32; 3]> {
+        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+        (0..n)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+                let r = (1.0 - y * y).sqrt();
+                let th = golden * i as f32;
+                let (x, z) = (r * th.cos(), r * th.sin());
+                let s = scale * (1.0 + bumps[0] * (3.0 * x).sin() * (2.0 * y).cos() + bumps[1] * z);
+                [
+                    centre[0] + stretch[0] * s * x,
+                    centre[1] + stretch[1] * s * y,
+                    centre[2] + stretch[2] * s * z,
+                ]
+            })
+            .collect()
+    }
+}

@@ -142,6 +142,16 @@ pub(crate) fn searched_fit(
     best
 }
 
+/// The rows `rows` of `src` moved by `flow`.
+pub(crate) fn moved_rows(src: &[[f32; 3]], flow: &[[f32; 3]], rows: &[u32]) -> Vec<[f32; 3]> {
+    rows.iter()
+        .map(|&i| {
+            let (p, f) = (src[i as usize], flow[i as usize]);
+            [p[0] + f[0], p[1] + f[1], p[2] + f[2]]
+        })
+        .collect()
+}
+
 /// Each piece of at least `min_points` moved by its [`searched_fit`] from the rigid fit of
 /// `flow` over it, where that places the piece closer to the target than `flow` does; None
 /// when no piece changed.
@@ -160,13 +170,7 @@ pub(crate) fn searched_starts(
         .filter(|(_, p)| p.len() >= min_points.max(3))
         .filter_map(|(n, piece)| {
             let a: Vec<[f32; 3]> = piece.iter().map(|&i| src[i as usize]).collect();
-            let b: Vec<[f32; 3]> = piece
-                .iter()
-                .map(|&i| {
-                    let (p, f) = (src[i as usize], flow[i as usize]);
-                    [p[0] + f[0], p[1] + f[1], p[2] + f[2]]
-                })
-                .collect();
+            let b = moved_rows(src, flow, piece);
             let start = crate::kabsch(&a, &b, None).ok()?;
             let (motion, cost) = searched_fit(&a, target, start, radius, keep);
             (cost < target.trimmed_cost(&b, keep)).then_some((n, motion))
@@ -196,16 +200,8 @@ pub(crate) fn better_per_piece(
     pieces: &[Vec<u32>],
     keep: f64,
 ) -> Vec<[f32; 3]> {
-    let placed = |flow: &[[f32; 3]], piece: &[u32]| {
-        let moved: Vec<[f32; 3]> = piece
-            .iter()
-            .map(|&i| {
-                let (p, f) = (src[i as usize], flow[i as usize]);
-                [p[0] + f[0], p[1] + f[1], p[2] + f[2]]
-            })
-            .collect();
-        target.trimmed_cost(&moved, keep)
-    };
+    let placed =
+        |flow: &[[f32; 3]], piece: &[u32]| target.trimmed_cost(&moved_rows(src, flow, piece), keep);
     let take_b: Vec<bool> = pieces
         .par_iter()
         .map(|piece| placed(b, piece) < placed(&a, piece))
@@ -228,21 +224,7 @@ mod tests {
 
     /// A bumpy closed surface of `n` points centred at `centre`.
     fn blob(n: usize, centre: [f32; 3], radius: f32) -> Vec<[f32; 3]> {
-        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-        (0..n)
-            .map(|i| {
-                let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
-                let r = (1.0 - y * y).sqrt();
-                let th = golden * i as f32;
-                let (x, z) = (r * th.cos(), r * th.sin());
-                let s = radius * (1.0 + 0.3 * (3.0 * x).sin() * (2.0 * y).cos() + 0.2 * z);
-                [
-                    centre[0] + 1.3 * s * x,
-                    centre[1] + s * y,
-                    centre[2] + 0.8 * s * z,
-                ]
-            })
-            .collect()
+        crate::test_shapes::bumpy_blob(n, centre, radius, [1.3, 1.0, 0.8], [0.3, 0.2])
     }
 
     #[test]

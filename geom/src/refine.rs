@@ -585,7 +585,6 @@ mod tests {
 
     /// Two bumpy blobs side by side, each moved by its own rigid motion.
     fn two_objects(n: usize) -> Scene {
-        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
         let motions = [
             RigidTransform::new(
                 UnitQuaternion::from_euler_angles(0.05, -0.1, 0.08),
@@ -600,14 +599,8 @@ mod tests {
         let mut tgt = Vec::new();
         let mut gt = Vec::new();
         for (o, motion) in motions.iter().enumerate() {
-            let cx = 3.0 * o as f32;
-            for i in 0..n {
-                let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
-                let r = (1.0 - y * y).sqrt();
-                let th = golden * i as f32;
-                let (x, z) = (r * th.cos(), r * th.sin());
-                let s = 1.0 + 0.25 * (3.0 * x).sin() * (2.0 * y).cos() + 0.15 * z;
-                let p = [cx + 1.2 * s * x, s * y, 0.8 * s * z];
+            let centre = [3.0 * o as f32, 0.0, 0.0];
+            for p in crate::test_shapes::bumpy_blob(n, centre, 1.0, [1.2, 1.0, 0.8], [0.25, 0.15]) {
                 let q = motion.apply(p);
                 src.push(p);
                 tgt.push(q);
@@ -684,14 +677,7 @@ mod tests {
         let pieces = objects::separate_pieces(&src, &KnnIndex::new(&src));
         for piece in &pieces {
             let placed = |f: &[[f32; 3]]| {
-                let m: Vec<[f32; 3]> = piece
-                    .iter()
-                    .map(|&i| {
-                        let (p, v) = (src[i as usize], f[i as usize]);
-                        [p[0] + v[0], p[1] + v[1], p[2] + v[2]]
-                    })
-                    .collect();
-                target.trimmed_cost(&m, with.keep)
+                target.trimmed_cost(&objects::moved_rows(&src, f, piece), with.keep)
             };
             assert!(
                 placed(&b) <= placed(&a),

@@ -25,9 +25,14 @@ fn rcp_estimator_answers_flow_and_pose_for_every_iteration_count() {
     let truth = motion(1);
     let target = moved(&blob(900, 4), &truth);
 
+    // the network's own answer: the refinement after it can land every iteration count on the
+    // same rigid fit of this one-body scene
     let mut previous: Option<Vec<[f32; 3]>> = None;
     for iterations in [0u16, 1, 3] {
-        let flow = client.flow(&source, &target, iterations).unwrap();
+        let flow = client
+            .flow_with(&source, &target, iterations, Refinement::Skip)
+            .unwrap();
+        assert!(!flow.refined);
         assert_eq!(flow.vectors.len(), source.len());
         assert!(finite(&flow.vectors), "non-finite flow at {iterations}");
         assert_eq!(flow.iterations, iterations as u32);
@@ -43,6 +48,8 @@ fn rcp_estimator_answers_flow_and_pose_for_every_iteration_count() {
         }
         previous = Some(flow.vectors);
     }
+    let served = client.flow(&source, &target, 3).unwrap();
+    assert!(served.refined && finite(&served.vectors));
 
     let pose = client.pose(&source, &target, 2).unwrap();
     let q = pose.transform.quaternion_wxyz();
