@@ -17,12 +17,15 @@
 //! wrongly. The object search ([`PatchRefineParams::object_search`], on by default) splits
 //! the source into spatially separate pieces, fits each piece as a whole from a grid of
 //! translations around the rigid fit of its flow, runs the refinement again from those fits,
-//! and gives each piece whichever of the two refined flows places it closer to the target.
+//! and gives each piece whichever places it closer to the target: the two refined flows or
+//! the whole-piece fit itself (patches slide along a wide flat piece such as a wall).
 //! Validation split (`rcp-eval --sim things --count 8 --seed 100|200 --iters 7
 //! --refine-object-search R`, session 8), EPE3D: none 0.052 and 0.029; R = 0.5 m (the
 //! default) 0.041 and 0.025; 0.8 0.039 and 0.024; 1.0 0.039 and 0.023; 1.2 0.043 and 0.025;
 //! on 30 more pairs (`--count 30 --seed 300`) 0.5 gave 0.031 and 1.0 0.032, which decided.
-//! LiDAR sweeps (seed 100): 0.0012 with 0.5 and 1.0. It about doubles the refinement time.
+//! LiDAR sweeps (seed 100): 0.0012 with 0.5 and 1.0. Letting the whole-piece fits compete as
+//! well took 0.041 / 0.025 / 0.031 (seeds 100 / 200 / 300) to 0.041 / 0.023 / 0.028 at no
+//! cost. It about doubles the refinement time.
 //!
 //! Measured with the shipped flow weights on the validation split (`rcp-eval --sim things|lidar
 //! --count 8 --seed 100 --iters 7`, session 7): things-like EPE3D 0.141 m for the network
@@ -75,8 +78,8 @@ pub struct PatchRefineParams {
     /// Object search (metres; 0: off): the source is split into spatially separate pieces;
     /// each piece of at least [`OBJECT_MIN_POINTS`] is also fitted as a whole from the
     /// translations of the rigid fit of its flow on a grid this far each way; the refinement
-    /// runs again from those fits, and each piece keeps whichever of the two refined flows
-    /// places it closer to the target.
+    /// runs again from those fits, and each piece keeps whichever of the two refined flows and
+    /// its whole-piece fit places it closer to the target.
     pub object_search: f32,
 }
 
@@ -307,11 +310,15 @@ pub fn refine_flow_by_patches(
         return Ok(refined);
     };
     let alternative = refine_from(src, &target, &restarted, &patches, params);
+    let chosen =
+        objects::better_per_piece(src, &target, refined, &alternative, &pieces, params.keep);
+    // the whole-piece fits themselves compete too: on a wide flat piece (a wall) the patches
+    // slide along the surface, where only the whole piece says where it belongs
     Ok(objects::better_per_piece(
         src,
         &target,
-        refined,
-        &alternative,
+        chosen,
+        &restarted,
         &pieces,
         params.keep,
     ))
