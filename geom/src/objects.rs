@@ -50,16 +50,16 @@ pub(crate) fn separate_pieces(points: &[[f32; 3]], index: &KnnIndex) -> Vec<Vec<
     }
     let (idx, d2) = index.knn(points, k);
     let mut parent: Vec<usize> = (0..points.len()).collect();
-    let mut d = Vec::with_capacity(k);
+    let mut sorted = Vec::with_capacity(k);
     for i in 0..points.len() {
         let row = i * k..(i + 1) * k;
-        d.clear();
-        // the first neighbour of a point is itself (or a duplicate of it)
-        d.extend(d2[row.clone()].iter().skip(1).map(|v| v.sqrt()));
-        let mut sorted = d.clone();
+        // the first neighbour of a point is itself (or a duplicate of it); knn distances are
+        // squared, so the median is compared squared too
+        sorted.clear();
+        sorted.extend_from_slice(&d2[row.start + 1..row.end]);
         sorted.sort_by(f32::total_cmp);
-        let limit = LINK_FACTOR * sorted[sorted.len() / 2];
-        for (&j, &dist) in idx[row].iter().skip(1).zip(&d) {
+        let limit = LINK_FACTOR * LINK_FACTOR * sorted[sorted.len() / 2];
+        for (&j, &dist) in idx[row.clone()].iter().zip(&d2[row]).skip(1) {
             if dist <= limit {
                 let (a, b) = (root(&mut parent, i), root(&mut parent, j as usize));
                 parent[a] = b;
@@ -114,16 +114,15 @@ pub(crate) fn searched_fit(
         })
         .filter(|c| *c != [0.0; 3])
         .collect();
+    let mut d = Vec::with_capacity(sub.len());
     let mut scored: Vec<([f32; 3], f32)> = cells
         .into_iter()
         .map(|c| {
-            let mut d: Vec<f32> = sub
-                .iter()
-                .map(|p| {
-                    let q = [p[0] + c[0], p[1] + c[1], p[2] + c[2]];
-                    target.index.nearest(q).1.sqrt()
-                })
-                .collect();
+            d.clear();
+            d.extend(sub.iter().map(|p| {
+                let q = [p[0] + c[0], p[1] + c[1], p[2] + c[2]];
+                target.index.nearest(q).1.sqrt()
+            }));
             (c, trimmed_mean(&mut d, keep))
         })
         .collect();
@@ -190,27 +189,39 @@ pub(crate) fn searched_starts(
     Some(out)
 }
 
-/// Per piece, whichever of the flows `a` and `b` places it closer to the target (trimmed mean
-/// distance; `a` on a tie).
-pub(crate) fn better_per_piece(
+/// Per piece, whichever of `candidates` (flows, one vector per source point) places it
+/// closest to the target (trimmed mean distance; the earlier candidate on a tie). Each
+/// candidate's cost is computed once per piece.
+pub(crate) fn best_per_piece(
     src: &[[f32; 3]],
     target: &IcpTarget,
-    a: Vec<[f32; 3]>,
-    b: &[[f32; 3]],
+    candidates: &[&[[f32; 3]]],
     pieces: &[Vec<u32>],
     keep: f64,
 ) -> Vec<[f32; 3]> {
-    let placed =
-        |flow: &[[f32; 3]], piece: &[u32]| target.trimmed_cost(&moved_rows(src, flow, piece), keep);
-    let take_b: Vec<bool> = pieces
+    let Some(first) = candidates.first() else {
+        return Vec::new();
+    };
+    let winner: Vec<usize> = pieces
         .par_iter()
-        .map(|piece| placed(b, piece) < placed(&a, piece))
+        .map(|piece| {
+            let costs = candidates
+                .iter()
+                .map(|f| target.trimmed_cost(&moved_rows(src, f, piece), keep));
+            costs
+                .enumerate()
+                .fold(
+                    (0, f32::INFINITY),
+                    |best, (n, c)| if c < best.1 { (n, c) } else { best },
+                )
+                .0
+        })
         .collect();
-    let mut out = a;
-    for (piece, take) in pieces.iter().zip(take_b) {
-        if take {
+    let mut out = first.to_vec();
+    for (piece, n) in pieces.iter().zip(winner) {
+        if n > 0 {
             for &i in piece {
-                out[i as usize] = b[i as usize];
+                out[i as usize] = candidates[n][i as usize];
             }
         }
     }
@@ -302,7 +313,7 @@ mod tests {
         let b: Vec<[f32; 3]> = (0..600)
             .map(|i| if i < 300 { wrong } else { shift })
             .collect();
-        let out = better_per_piece(&src, &target, a, &b, &pieces, 0.9);
+        let out = best_per_piece(&src, &target, &[&a, &b], &pieces, 0.9);
         assert!(out.iter().all(|f| *f == shift));
     }
 }

@@ -310,15 +310,12 @@ pub fn refine_flow_by_patches(
         return Ok(refined);
     };
     let alternative = refine_from(src, &target, &restarted, &patches, params);
-    let chosen =
-        objects::better_per_piece(src, &target, refined, &alternative, &pieces, params.keep);
     // the whole-piece fits themselves compete too: on a wide flat piece (a wall) the patches
     // slide along the surface, where only the whole piece says where it belongs
-    Ok(objects::better_per_piece(
+    Ok(objects::best_per_piece(
         src,
         &target,
-        chosen,
-        &restarted,
+        &[&refined, &alternative, &restarted],
         &pieces,
         params.keep,
     ))

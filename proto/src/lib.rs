@@ -354,6 +354,11 @@ impl ResponseHeader {
         self.detail = fixed_str(&error.detail);
     }
 
+    /// A refinement ran after the estimator's first answer ([`response_flags::REFINED`]).
+    pub fn refined(&self) -> bool {
+        self.flags & response_flags::REFINED != 0
+    }
+
     /// Ok, or the error this response carries (an unknown status maps to `Internal`).
     pub fn result(&self) -> Result<(), ProtoError> {
         match ErrorCode::from_u32(self.status) {
