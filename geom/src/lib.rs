@@ -1,7 +1,8 @@
 //! Point-cloud geometry shared by the network, the classical estimator and the tools:
 //! farthest-point sampling, k-nearest neighbours (kiddo's k-d tree and a voxel grid, both exact)
 //! with within-radius queries, 3-NN inverse-distance interpolation, weighted Kabsch and rigid
-//! point-to-point ICP, and a piecewise-rigid refinement of a scene flow.
+//! point-to-point ICP, a translation grid search for rigid fits, and a piecewise-rigid
+//! refinement of a scene flow.
 //!
 //! Everything here is plain Rust on `[f32; 3]` points and deterministic for a given input.
 
@@ -12,6 +13,7 @@ mod objects;
 mod plane;
 mod refine;
 mod sampling;
+mod search;
 mod transform;
 
 pub use icp::{IcpParams, IcpResult, icp, icp_with_index};
@@ -24,6 +26,7 @@ pub use neighbours::{
 pub use plane::{normals, point_to_plane_step};
 pub use refine::{IcpTarget, PatchRefineParams, refine_flow_by_patches, trimmed_icp, trimmed_mean};
 pub use sampling::{canonical_start, farthest_point_sampling, gather_points};
+pub use search::{ShiftGrid, best_shifts};
 pub use transform::RigidTransform;
 
 /// Why a geometric computation could not produce an answer.

@@ -1,6 +1,7 @@
 //! In-process inference for the daemon: load weights once, estimate rigid poses.
 
 use crate::net::{PoseConfig, RcpPoseNet};
+use crate::visibility;
 use crate::weights::{PoseError, read_file, read_pose_weights};
 use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
@@ -191,6 +192,40 @@ pub const RESTART_ANGLES_DEG: [f64; 2] = [30.0, 45.0];
 /// 7.0 deg on the selection splits); with [`ROTATION_RANGE_SLACK_DEG`] they are what lowers it.
 pub const NEIGHBOURHOOD_GRID_DEG: [f64; 3] = [-45.0, 0.0, 45.0];
 
+/// The grid of shifts by which [`refine_with_plane_icp_from`] also moves the best of its
+/// refined poses, refining again from the [`rcp_geom::ShiftGrid::starts`] best placed: shapes
+/// that repeat along a direction (stairs, shelves, long sofas) let trimmed ICP settle one step
+/// off, with the rotation right and the translation 0.15-0.45 away, and no rotation restart
+/// reaches the right step. Step 0.1 to 0.5 (the protocol's translation range each way).
+/// Measured on the selection splits (seeds 3000000 and 5000000, 30 pairs each, 7 iterations):
+/// Error(t) 0.0224 and 0.0495 without, 0.0168 and 0.0212 with it (Error(R) 0.77 and 1.18 deg
+/// against 0.78 and 1.14); radius 0.4 and 0.6 (step 0.1) gave the same, 10 starts instead of 5
+/// 0.0322 and 0.0209 (a wrong step placed better). `cargo build --release -p rcp-pose
+/// --example pose_slide`.
+pub const SLIDE_GRID: rcp_geom::ShiftGrid = rcp_geom::ShiftGrid {
+    radius: 0.5,
+    steps: 5,
+    sample_points: 128,
+    starts: 5,
+};
+
+/// Weight of the visibility cost ([`visibility::unexplained`], a share of points) added to the
+/// trimmed alignment cost (a mean distance) when [`refine_with_plane_icp_from`] ranks the
+/// candidates turned at most [`VISIBILITY_TURN_DEG`] from its best: the step of a repeating
+/// shape that the trimmed cost cannot choose leaves points of one crop inside the other's hull
+/// unmatched. Measured on three selection splits (seeds 3000000 and 5000000, 30 pairs each,
+/// 7000000, 50 pairs; 7 iterations; Error(R) deg / Error(t)): with [`SLIDE_GRID`] alone
+/// 0.78 / 0.0168, 1.14 / 0.0212, 5.05 / 0.0601; with this weight 0.76 / 0.0169,
+/// 1.14 / 0.0210, 4.93 / 0.0435. Ranking all candidates with it instead moved rotations too:
+/// weight 0.1 gave 0.76 / 0.0169, 1.25 / 0.0226, 2.87 / 0.0472; 0.3 gave 0.76 / 0.0169,
+/// 1.25 / 0.0226, 4.28 / 0.0382 (with pairs turned to 26 and 58 deg); 1.0 gave
+/// 0.76 / 0.0169, 1.33 / 0.0281, 4.01 / 0.0385. Reports in `runs/eval-s9/pose/`.
+pub const VISIBILITY_WEIGHT: f32 = 0.3;
+
+/// How far (degrees) a candidate's rotation may lie from the best one's for the visibility
+/// cost to rank it ([`VISIBILITY_WEIGHT`]): it settles translations, not turns.
+pub const VISIBILITY_TURN_DEG: f64 = 5.0;
+
 /// How far (degrees) a refined pose's per-axis rotation angles may exceed the range the
 /// shipped weights were trained on (rcp-sim's protocol: up to `max_angle_deg` = 45 about each
 /// axis, Rx Ry Rz) and still compete: beyond it, a pose wins only when no candidate lies
@@ -236,10 +271,13 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// lacks (the protocol keeps 70 % of each cloud) does not pull the pose, and the clouds can
 /// slide along their surfaces. It runs from `start`, from `start` turned by each of
 /// [`RESTART_ANGLES_DEG`] about each axis (12 starts) and by each rotation of
-/// [`NEIGHBOURHOOD_GRID_DEG`] (26 starts), in parallel, and answers with the pose of the lowest
-/// trimmed alignment cost, `start` itself included, among those whose rotation lies within
-/// `range_deg` per axis ([`largest_axis_angle_deg`]; [`default_rotation_range_deg`] is the
-/// trained range with [`ROTATION_RANGE_SLACK_DEG`]), or among all when none does.
+/// [`NEIGHBOURHOOD_GRID_DEG`] (26 starts), in parallel, then from the best of those moved by
+/// the best shifts of [`SLIDE_GRID`]. The best is the lowest trimmed alignment cost, `start`
+/// itself included, among the answers whose rotation lies within `range_deg` per axis
+/// ([`largest_axis_angle_deg`]; [`default_rotation_range_deg`] is the trained range with
+/// [`ROTATION_RANGE_SLACK_DEG`]), or among all when none does. Among the answers turned at most
+/// [`VISIBILITY_TURN_DEG`] from it, the one of the lowest trimmed cost plus
+/// [`VISIBILITY_WEIGHT`] times the visibility cost wins.
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -250,9 +288,10 @@ pub fn refine_with_plane_icp(
 }
 
 /// [`refine_with_plane_icp`] from several starts, each with its [`RESTART_ANGLES_DEG`] turns,
-/// the first also with its [`NEIGHBOURHOOD_GRID_DEG`] turns (2 starts: 52 refinements); the
-/// lowest trimmed alignment cost within `range_deg` wins (the first start, unrefined,
-/// included).
+/// the first also with its [`NEIGHBOURHOOD_GRID_DEG`] turns (2 starts: 52 refinements), and
+/// the best of those with its [`SLIDE_GRID`] shifts (5 more); the lowest trimmed alignment
+/// cost within `range_deg` (the first start, unrefined, included) and the visibility cost
+/// among the answers near it decide.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -282,6 +321,10 @@ fn refine_onto(
         )));
     }
     let keep = crate::net::ALIGNMENT_KEEP;
+    let directions = visibility::hull_directions();
+    let src_index = rcp_geom::KnnIndex::new(src);
+    let src_hull = visibility::Hull::new(src, &src_index, &directions);
+    let tgt_hull = visibility::Hull::new(target.points, &target.index, &directions);
     let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(src), keep);
     let centroid = src
         .iter()
@@ -315,13 +358,31 @@ fn refine_onto(
             }
         }
     }
-    let mut candidates = vec![(*start, cost(start))];
-    candidates.par_extend(starts.par_iter().map(|s| {
+    let refine = |s: &RigidTransform| {
         let r = rcp_geom::trimmed_icp(src, target, *s, PLANE_ICP_ITERATIONS, keep);
         (r, cost(&r))
-    }));
+    };
+    let mut candidates = vec![(*start, cost(start))];
+    candidates.par_extend(starts.par_iter().map(refine));
     let best = lowest_cost_in_range(&candidates, range_deg).expect("the start is a candidate");
-    Ok(candidates[best].0)
+    let slides = rcp_geom::best_shifts(src, target, &candidates[best].0, &SLIDE_GRID, keep);
+    candidates.par_extend(slides.par_iter().map(refine));
+    let best = lowest_cost_in_range(&candidates, range_deg).expect("the start is a candidate");
+    // among the poses turned little from the best, the visibility cost also counts
+    let chosen = candidates[best].0;
+    let near: Vec<(RigidTransform, f32)> = candidates
+        .par_iter()
+        .filter(|(t, _)| t.rotation.angle_to(&chosen.rotation) <= VISIBILITY_TURN_DEG.to_radians())
+        .map(|(t, c)| {
+            let unexplained = visibility::unexplained(src, &src_hull, target.points, &tgt_hull, t);
+            (*t, c + VISIBILITY_WEIGHT * unexplained)
+        })
+        .collect();
+    let best = near
+        .iter()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .expect("the best is near itself");
+    Ok(best.0)
 }
 
 impl RcpPoseEstimator {
@@ -402,6 +463,49 @@ mod tests {
         assert!(
             off.angle_degrees() < 0.5 && off.translation.norm() < 0.01,
             "with no range the true pose is found: {} deg, {} off",
+            off.angle_degrees(),
+            off.translation.norm()
+        );
+    }
+
+    /// A staircase of `steps` steps (tread and riser 0.3, 0.6 wide), sampled every 0.03.
+    fn staircase(steps: usize) -> Vec<[f32; 3]> {
+        let (run, d) = (0.3f32, 0.03f32);
+        let mut points = Vec::new();
+        for i in 0..steps {
+            let base = i as f32 * run;
+            for a in 0..10 {
+                for z in 0..20 {
+                    let (a, z) = (a as f32 * d, z as f32 * d);
+                    points.push([base + a, base + run, z]); // tread
+                    points.push([base, base + a, z]); // riser
+                }
+            }
+        }
+        points
+    }
+
+    /// Started a step off, trimmed ICP keeps the staircase there (two of three steps match
+    /// exactly) and no rotation restart reaches the right step; the shift grid does.
+    #[test]
+    fn a_repeating_shape_started_a_step_off_is_moved_back() {
+        let src = staircase(3);
+        let truth = RigidTransform::new(rxyz(10.0, -5.0, 20.0), Vector3::new(0.1, -0.2, 0.05));
+        let tgt = truth.apply_all(&src);
+        let step = RigidTransform::new(UnitQuaternion::identity(), Vector3::new(0.3, 0.3, 0.0));
+        let start = truth.compose(&step);
+        let target = rcp_geom::IcpTarget::new(&tgt, true);
+        let stuck = rcp_geom::trimmed_icp(&src, &target, start, PLANE_ICP_ITERATIONS, 0.7);
+        assert!(
+            truth.inverse().compose(&stuck).translation.norm() > 0.2,
+            "the case needs the search: ICP alone found the right step"
+        );
+        let refined =
+            refine_with_plane_icp(&src, &tgt, &start, default_rotation_range_deg()).unwrap();
+        let off = truth.inverse().compose(&refined);
+        assert!(
+            off.angle_degrees() < 0.5 && off.translation.norm() < 0.01,
+            "{} deg, {} off",
             off.angle_degrees(),
             off.translation.norm()
         );

@@ -17,6 +17,7 @@ pub mod optim;
 pub mod overlap;
 pub mod pictures;
 pub mod train;
+pub mod visibility;
 pub mod weights;
 
 pub use estimator::RcpPoseEstimator;
