@@ -94,7 +94,7 @@ fn pose(c: &mut Criterion) {
     let mut g = c.benchmark_group("refine/pose");
     g.sample_size(20);
     let range = default_rotation_range_deg();
-    g.bench_function("plane-52-starts/2048", |b| {
+    g.bench_function("plane-served/2048", |b| {
         b.iter(|| {
             black_box(refine_with_plane_icp_from(
                 &pair.src, &pair.tgt, &starts, range,
