@@ -189,9 +189,22 @@ pub(crate) fn searched_starts(
     Some(out)
 }
 
+/// [`best_per_piece`] takes the last candidate (the whole-piece rigid fit) wherever it places
+/// the piece at most this much farther from the target (relative) than the best placed
+/// candidate, both by the trimmed mean and by the plain mean distance. Patches slide along a
+/// wide flat piece (a wall) and fit it a little closer than the true motion does; the plain
+/// mean keeps the rigid fit from winning where it leaves a small part of the piece (an
+/// object on the wall, a car on the road) off the target, which the trimmed mean would not
+/// see. Validation (`rcp-eval --sim things --iters 7`, session 9), served EPE3D without /
+/// with: seed 100 0.0405 / 0.0400, seed 200 0.0233 / 0.0181, seed 300 (30 pairs) 0.0275 /
+/// 0.0262; 0.03 gave 0.0401 / 0.0199 / 0.0264. LiDAR-like seed 100 (`--sim lidar --iters 14`)
+/// 0.00118 / 0.00119 (0.00123 without the plain-mean test).
+pub(crate) const RIGID_SLACK: f32 = 0.06;
+
 /// Per piece, whichever of `candidates` (flows, one vector per source point) places it
-/// closest to the target (trimmed mean distance; the earlier candidate on a tie). Each
-/// candidate's cost is computed once per piece.
+/// closest to the target (trimmed mean distance; the earlier candidate on a tie), except that
+/// the last candidate, the whole-piece rigid fit, wins where it is within [`RIGID_SLACK`] of
+/// the best. Each candidate's distances are computed once per piece.
 pub(crate) fn best_per_piece(
     src: &[[f32; 3]],
     target: &IcpTarget,
@@ -202,19 +215,39 @@ pub(crate) fn best_per_piece(
     let Some(first) = candidates.first() else {
         return Vec::new();
     };
+    let last = candidates.len() - 1;
     let winner: Vec<usize> = pieces
         .par_iter()
         .map(|piece| {
-            let costs = candidates
+            let mut d = Vec::with_capacity(piece.len());
+            // (trimmed mean, plain mean) distance of each candidate
+            let costs: Vec<(f32, f32)> = candidates
                 .iter()
-                .map(|f| target.trimmed_cost(&moved_rows(src, f, piece), keep));
-            costs
-                .enumerate()
-                .fold(
-                    (0, f32::INFINITY),
-                    |best, (n, c)| if c < best.1 { (n, c) } else { best },
-                )
-                .0
+                .map(|f| {
+                    d.clear();
+                    d.extend(
+                        moved_rows(src, f, piece)
+                            .iter()
+                            .map(|p| target.index.nearest(*p).1.sqrt()),
+                    );
+                    let mean = d.iter().sum::<f32>() / d.len().max(1) as f32;
+                    (trimmed_mean(&mut d, keep), mean)
+                })
+                .collect();
+            let (best, trimmed, plain) =
+                costs
+                    .iter()
+                    .enumerate()
+                    .fold((0, f32::INFINITY, f32::INFINITY), |best, (n, c)| {
+                        if c.0 < best.1 { (n, c.0, c.1) } else { best }
+                    });
+            let rigid = costs[last];
+            let within = 1.0 + RIGID_SLACK;
+            if rigid.0 <= trimmed * within && rigid.1 <= plain * within {
+                last
+            } else {
+                best
+            }
         })
         .collect();
     let mut out = first.to_vec();
@@ -315,5 +348,37 @@ mod tests {
             .collect();
         let out = best_per_piece(&src, &target, &[&a, &b], &pieces, 0.9);
         assert!(out.iter().all(|f| *f == shift));
+    }
+
+    /// A flat grid matched onto itself: the rigid candidate (last) lands every point 10.5 mm
+    /// off the target, the first 10 mm off. The rigid one wins within the slack, not beyond
+    /// it, and not where it leaves a few points far off (which the trimmed mean drops).
+    #[test]
+    fn the_whole_piece_fit_wins_within_the_slack_unless_it_leaves_points_off() {
+        let src: Vec<[f32; 3]> = (0..100)
+            .map(|i| [(i % 10) as f32, (i / 10) as f32, 0.0])
+            .collect();
+        let target = IcpTarget::new(&src, false);
+        let pieces = vec![(0..100u32).collect::<Vec<_>>()];
+        let up = |dz: f32| vec![[0.0f32, 0.0, dz]; 100];
+        let choose = |rigid: &[[f32; 3]]| {
+            let near = up(0.010);
+            let out = best_per_piece(&src, &target, &[&near, rigid], &pieces, 0.9);
+            if out == near {
+                "near"
+            } else if out == rigid {
+                "rigid"
+            } else {
+                "mixed"
+            }
+        };
+        // 10.5 mm is 5 % more than 10 mm, 12 mm 20 % more: inside and outside the slack
+        assert_eq!(choose(&up(0.0105)), "rigid");
+        assert_eq!(choose(&up(0.012)), "near");
+        let mut lifted = up(0.0105);
+        for f in &mut lifted[..5] {
+            f[2] = 1.0;
+        }
+        assert_eq!(choose(&lifted), "near");
     }
 }

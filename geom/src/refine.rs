@@ -25,7 +25,9 @@
 //! on 30 more pairs (`--count 30 --seed 300`) 0.5 gave 0.031 and 1.0 0.032, which decided.
 //! LiDAR sweeps (seed 100): 0.0012 with 0.5 and 1.0. Letting the whole-piece fits compete as
 //! well took 0.041 / 0.025 / 0.031 (seeds 100 / 200 / 300) to 0.041 / 0.023 / 0.028 at no
-//! cost. It about doubles the refinement time.
+//! cost. It about doubles the refinement time. Preferring the whole-piece fit wherever it is
+//! within [`objects::RIGID_SLACK`] (6 %) of the best placed candidate took them to 0.040 /
+//! 0.018 / 0.026 (session 9; LiDAR 0.0012 unchanged), again at no cost.
 //!
 //! Measured with the shipped flow weights on the validation split (`rcp-eval --sim things|lidar
 //! --count 8 --seed 100 --iters 7`, session 7): things-like EPE3D 0.141 m for the network
@@ -79,7 +81,8 @@ pub struct PatchRefineParams {
     /// each piece of at least [`OBJECT_MIN_POINTS`] is also fitted as a whole from the
     /// translations of the rigid fit of its flow on a grid this far each way; the refinement
     /// runs again from those fits, and each piece keeps whichever of the two refined flows and
-    /// its whole-piece fit places it closer to the target.
+    /// its whole-piece fit places it closer to the target (the whole-piece fit where it is
+    /// about as close, see [`objects::RIGID_SLACK`]).
     pub object_search: f32,
 }
 
@@ -751,19 +754,28 @@ mod tests {
                 }
             })
             .collect();
-        let floor_epe = |merge_distance: f32| {
+        let floor_epe = |merge_distance: f32, object_search: f32| {
             let params = PatchRefineParams {
                 patches: 64,
                 merge_distance,
+                object_search,
                 ..Default::default()
             };
             let refined = refine_flow_by_patches(&src, &tgt, &slid, &params).unwrap();
             epe(&refined[..floor], &gt[..floor])
         };
-        let (apart, merged) = (floor_epe(0.0), floor_epe(0.1));
+        // the merge alone (the object search off: its whole-piece fit fixes the slide too)
+        let (apart, merged) = (floor_epe(0.0, 0.0), floor_epe(0.1, 0.0));
         assert!(
             merged < 0.75 * apart,
             "floor EPE {apart} apart, {merged} merged"
+        );
+        // the defaults: the whole piece (floor and bump) fitted as one body keeps the floor
+        // where it belongs
+        let served = floor_epe(0.1, PatchRefineParams::default().object_search);
+        assert!(
+            served < 0.75 * apart,
+            "floor EPE {apart} apart, {served} served"
         );
     }
 

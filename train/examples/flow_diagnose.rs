@@ -11,11 +11,18 @@
 //! from the network's flow 0.039 (the network's start is outside ICP's basin for some near
 //! objects even with the true segmentation); with a grid of translations searched per true
 //! object, 0.023. That led to the object search, which finds the objects without the truth.
+//!
+//! Each object's line is followed by the pieces of the object search that hold it (the
+//! largest one's objects as id:points). Session 9, seed 100, before the rigid slack
+//! (`runs/eval-s9/flow-val/diag-pieces-100.log`): most of the served error left is in pieces
+//! that hold several objects of comparable size (a wall and the things touching it), where
+//! neither the whole-piece fit nor the patches are right for every object.
 use std::collections::BTreeMap;
 
 use candle_core::DType;
 use rcp_geom::{
-    IcpTarget, PatchRefineParams, RigidTransform, kabsch, refine_flow_by_patches, trimmed_icp,
+    IcpTarget, KnnIndex, PatchRefineParams, RigidTransform, kabsch, refine_flow_by_patches,
+    trimmed_icp,
 };
 use rcp_model::Mode;
 use rcp_train::data::{draw_pair, held_out_seed, mix};
@@ -29,6 +36,35 @@ fn epe(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
         })
         .sum::<f64>()
         / a.len().max(1) as f64
+}
+
+/// The source's pieces as the object search splits it (a copy of `rcp_geom`'s private
+/// `separate_pieces`: 8 neighbours, links under 2.5 times the point's median distance), as
+/// one piece id per point.
+fn piece_ids(points: &[[f32; 3]]) -> Vec<usize> {
+    let k = 9.min(points.len());
+    let (idx, d2) = KnnIndex::new(points).knn(points, k);
+    let mut parent: Vec<usize> = (0..points.len()).collect();
+    fn root(p: &mut [usize], mut i: usize) -> usize {
+        while p[i] != i {
+            p[i] = p[p[i]];
+            i = p[i];
+        }
+        i
+    }
+    for i in 0..points.len() {
+        let row = i * k..(i + 1) * k;
+        let mut sorted = d2[row.start + 1..row.end].to_vec();
+        sorted.sort_by(f32::total_cmp);
+        let limit = 2.5 * 2.5 * sorted[sorted.len() / 2];
+        for (&j, &d) in idx[row.clone()].iter().zip(&d2[row]).skip(1) {
+            if d <= limit {
+                let (a, b) = (root(&mut parent, i), root(&mut parent, j as usize));
+                parent[a] = b;
+            }
+        }
+    }
+    (0..points.len()).map(|i| root(&mut parent, i)).collect()
 }
 
 fn main() -> anyhow::Result<()> {
@@ -76,6 +112,15 @@ fn main() -> anyhow::Result<()> {
             "pair {i}: net {e_net:.4} served {e_srv:.4} from-gt {e_gt:.4} objects {}",
             groups.len()
         );
+        let piece = piece_ids(&pair.src);
+        let mut piece_objects: BTreeMap<usize, BTreeMap<u32, usize>> = BTreeMap::new();
+        for (k, &o) in obj.iter().enumerate() {
+            *piece_objects
+                .entry(piece[k])
+                .or_default()
+                .entry(o)
+                .or_default() += 1;
+        }
         for (o, idx) in &groups {
             let a: Vec<[f32; 3]> = idx.iter().map(|&k| pair.src[k]).collect();
             let b: Vec<[f32; 3]> = idx
@@ -112,6 +157,20 @@ fn main() -> anyhow::Result<()> {
                     .fold(0.0f32, f32::max)
             };
             let es = epe(&sub(&served), &g);
+            // the largest piece holding this object, and the objects in it (id:points)
+            let mut in_piece: BTreeMap<usize, usize> = BTreeMap::new();
+            for &k in idx {
+                *in_piece.entry(piece[k]).or_default() += 1;
+            }
+            let (main_piece, share) = in_piece
+                .iter()
+                .max_by_key(|(_, n)| **n)
+                .map(|(p, n)| (*p, *n))
+                .unwrap_or((0, 0));
+            let mates: Vec<String> = piece_objects[&main_piece]
+                .iter()
+                .map(|(o, n)| format!("{o}:{n}"))
+                .collect();
             println!(
                 "  obj {o:2} pts {:5} motion {mean_motion:.3} radius {extent:.2} depth {:.1}  net {:.4} served {es:.4} (share {:.3}) oracle-body {:.4} from-gt {:.4}",
                 idx.len(),
@@ -120,6 +179,11 @@ fn main() -> anyhow::Result<()> {
                 es * idx.len() as f64 / pair.src.len() as f64,
                 epe(&sub(&oracle), &g),
                 epe(&sub(&from_gt), &g),
+            );
+            println!(
+                "      in {} pieces, {share} in one holding [{}]",
+                in_piece.len(),
+                mates.join(" ")
             );
         }
         let e_obj = epe(&oracle, &pair.gt);
