@@ -222,6 +222,16 @@ pub const SLIDE_GRID: rcp_geom::ShiftGrid = rcp_geom::ShiftGrid {
 /// 0.76 / 0.0169, 1.33 / 0.0281, 4.01 / 0.0385. Reports in `runs/eval-s9/pose/`.
 pub const VISIBILITY_WEIGHT: f32 = 0.3;
 
+/// Share of the moved source whose nearest distances the cost that ranks the refined poses
+/// averages (ICP itself fits [`crate::net::ALIGNMENT_KEEP`], 0.7): two independent 70 % crops
+/// share less than 70 % of the source, so averaging the nearest 70 % charges the true pose for
+/// points the target lacks and favours poses slid or turned to overlap more. Selection splits
+/// (seeds 3000000, 5000000, 7000000; Error(R) deg / Error(t), with [`SLIDE_GRID`] and
+/// [`VISIBILITY_WEIGHT`]): 0.7 gave 0.76 / 0.0169, 1.14 / 0.0210, 4.93 / 0.0435; 0.6 gave
+/// 0.86 / 0.0165, 1.15 / 0.0210, 3.07 / 0.0403; 0.5 gave 0.87 / 0.0165, 1.15 / 0.0211,
+/// 2.47 / 0.0425 (bookshelves turned 56 and 64 deg came back to 4 and 24).
+pub const RANKING_KEEP: f64 = 0.5;
+
 /// How far (degrees) a candidate's rotation may lie from the best one's for the visibility
 /// cost to rank it ([`VISIBILITY_WEIGHT`]): it settles translations, not turns.
 pub const VISIBILITY_TURN_DEG: f64 = 5.0;
@@ -272,7 +282,8 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// slide along their surfaces. It runs from `start`, from `start` turned by each of
 /// [`RESTART_ANGLES_DEG`] about each axis (12 starts) and by each rotation of
 /// [`NEIGHBOURHOOD_GRID_DEG`] (26 starts), in parallel, then from the best of those moved by
-/// the best shifts of [`SLIDE_GRID`]. The best is the lowest trimmed alignment cost, `start`
+/// the best shifts of [`SLIDE_GRID`]. The best is the lowest trimmed alignment cost (nearest
+/// [`RANKING_KEEP`] share), `start`
 /// itself included, among the answers whose rotation lies within `range_deg` per axis
 /// ([`largest_axis_angle_deg`]; [`default_rotation_range_deg`] is the trained range with
 /// [`ROTATION_RANGE_SLACK_DEG`]), or among all when none does. Among the answers turned at most
@@ -325,7 +336,7 @@ fn refine_onto(
     let src_index = rcp_geom::KnnIndex::new(src);
     let src_hull = visibility::Hull::new(src, &src_index, &directions);
     let tgt_hull = visibility::Hull::new(target.points, &target.index, &directions);
-    let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(src), keep);
+    let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(src), RANKING_KEEP);
     let centroid = src
         .iter()
         .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
