@@ -10,6 +10,7 @@
 use rayon::prelude::*;
 
 use crate::refine::{IcpTarget, trimmed_icp, trimmed_mean};
+use crate::search::{ShiftGrid, best_shifts};
 use crate::{KnnIndex, RigidTransform};
 
 /// Neighbours each source point may link to.
@@ -21,7 +22,7 @@ const LINK_NEIGHBOURS: usize = 8;
 const LINK_FACTOR: f32 = 2.5;
 
 /// Steps of the translation grid on each side of the start (11 per axis).
-const SEARCH_STEPS: i32 = 5;
+const SEARCH_STEPS: u16 = 5;
 
 /// Points of an object that score each translation.
 const SEARCH_POINTS: usize = 128;
@@ -99,41 +100,15 @@ pub(crate) fn searched_fit(
     if radius <= 0.0 || a.is_empty() {
         return first;
     }
-    let stride = (a.len() / SEARCH_POINTS).max(1);
-    let sub: Vec<[f32; 3]> = a.iter().step_by(stride).map(|p| start.apply(*p)).collect();
-    let step = radius / SEARCH_STEPS as f32;
-    let axis = -SEARCH_STEPS..=SEARCH_STEPS;
-    let cells: Vec<[f32; 3]> = axis
-        .clone()
-        .flat_map(|i| {
-            let axis = axis.clone();
-            axis.clone().flat_map(move |j| {
-                axis.clone()
-                    .map(move |k| [i as f32 * step, j as f32 * step, k as f32 * step])
-            })
-        })
-        .filter(|c| *c != [0.0; 3])
-        .collect();
-    let mut d = Vec::with_capacity(sub.len());
-    let mut scored: Vec<([f32; 3], f32)> = cells
-        .into_iter()
-        .map(|c| {
-            d.clear();
-            d.extend(sub.iter().map(|p| {
-                let q = [p[0] + c[0], p[1] + c[1], p[2] + c[2]];
-                target.index.nearest(q).1.sqrt()
-            }));
-            (c, trimmed_mean(&mut d, keep))
-        })
-        .collect();
-    scored.sort_by(|x, y| x.1.total_cmp(&y.1));
+    let grid = ShiftGrid {
+        radius,
+        steps: SEARCH_STEPS,
+        sample_points: SEARCH_POINTS,
+        starts: SEARCH_KEEP,
+    };
     let mut best = first;
-    for (c, _) in scored.iter().take(SEARCH_KEEP) {
-        let shift = RigidTransform::new(
-            nalgebra::UnitQuaternion::identity(),
-            nalgebra::Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64),
-        );
-        let r = refine(shift.compose(&start));
+    for shifted in best_shifts(a, target, &start, &grid, keep) {
+        let r = refine(shifted);
         if r.1 < best.1 {
             best = r;
         }
