@@ -283,8 +283,8 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// [`RESTART_ANGLES_DEG`] about each axis (12 starts) and by each rotation of
 /// [`NEIGHBOURHOOD_GRID_DEG`] (26 starts), in parallel, then from the best of those moved by
 /// the best shifts of [`SLIDE_GRID`]. The best is the lowest trimmed alignment cost (nearest
-/// [`RANKING_KEEP`] share), `start`
-/// itself included, among the answers whose rotation lies within `range_deg` per axis
+/// [`RANKING_KEEP`] share), `start` itself included, among the answers whose rotation lies
+/// within `range_deg` per axis
 /// ([`largest_axis_angle_deg`]; [`default_rotation_range_deg`] is the trained range with
 /// [`ROTATION_RANGE_SLACK_DEG`]), or among all when none does. Among the answers turned at most
 /// [`VISIBILITY_TURN_DEG`] from it, the one of the lowest trimmed cost plus
