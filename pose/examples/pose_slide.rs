@@ -12,119 +12,50 @@
 //! served refinement searches the same grid, the comparison measures a second round.
 //! cargo build --release -p rcp-pose --example pose_slide;
 //! target/release/examples/pose_slide COUNT SEED
-use rcp_geom::nalgebra::{UnitQuaternion, Vector3};
-use rcp_geom::{IcpTarget, KnnIndex, RigidTransform, trimmed_icp, trimmed_mean};
+use rcp_geom::{IcpTarget, KnnIndex, RigidTransform, ShiftGrid, best_shifts, trimmed_icp};
 use rcp_pose::estimator::{PLANE_ICP_ITERATIONS, RcpPoseEstimator, largest_axis_angle_deg};
 use rcp_pose::metrics::pair_errors;
+use rcp_pose::visibility;
 use rcp_sim::{ShapeSplit, SimConfig, generate_pose_detail};
 
-/// Directions spread over the sphere (Fibonacci lattice).
-fn directions(k: usize) -> Vec<Vector3<f32>> {
-    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-    (0..k)
-        .map(|i| {
-            let z = 1.0 - 2.0 * (i as f32 + 0.5) / k as f32;
-            let r = (1.0 - z * z).sqrt();
-            let a = golden * i as f32;
-            Vector3::new(r * a.cos(), r * a.sin(), z)
-        })
-        .collect()
+/// Shares of the moved source unexplained by the target's hull and of the target unexplained
+/// by the moved source's hull (`rcp_pose::visibility`, measured in the target's frame).
+fn unexplained_shares(moved: &[[f32; 3]], tgt: &[[f32; 3]]) -> (f32, f32) {
+    let dirs = visibility::hull_directions();
+    let (mi, ti) = (KnnIndex::new(moved), KnnIndex::new(tgt));
+    let (mh, th) = (
+        visibility::Hull::new(moved, &mi, &dirs),
+        visibility::Hull::new(tgt, &ti, &dirs),
+    );
+    (
+        th.unexplained_share(moved.iter().copied()),
+        mh.unexplained_share(tgt.iter().copied()),
+    )
 }
 
-/// Support values of `points` along `dirs`: the polytope {x : d·x <= h_d} holds their hull.
-fn support(points: &[[f32; 3]], dirs: &[Vector3<f32>]) -> Vec<f32> {
-    dirs.iter()
-        .map(|d| {
-            points
-                .iter()
-                .map(|p| d.x * p[0] + d.y * p[1] + d.z * p[2])
-                .fold(f32::MIN, f32::max)
-        })
-        .collect()
-}
-
-/// How deep `p` lies inside the support polytope (negative outside).
-fn depth(p: [f32; 3], dirs: &[Vector3<f32>], h: &[f32]) -> f32 {
-    dirs.iter()
-        .zip(h)
-        .map(|(d, h)| h - (d.x * p[0] + d.y * p[1] + d.z * p[2]))
-        .fold(f32::MAX, f32::min)
-}
-
-/// Share of `a`'s points deeper than `margin` inside `b`'s hull that lie farther than `far` from
-/// every point of `b`.
-fn unexplained(a: &[[f32; 3]], b: &[[f32; 3]], margin: f32, far: f32) -> (f32, usize) {
-    let dirs = directions(256);
-    let h = support(b, &dirs);
-    let index = KnnIndex::new(b);
-    let mut inside = 0;
-    let mut bad = 0;
-    for p in a {
-        if depth(*p, &dirs, &h) > margin {
-            inside += 1;
-            if index.nearest(*p).1.sqrt() > far {
-                bad += 1;
-            }
-        }
-    }
-    (bad as f32 / a.len() as f32, inside)
-}
-
-/// Trimmed ICP of `src` onto `target` from `start` and from the `keep_cells` translations of
-/// `start` on a (2 steps + 1)^3 grid of `radius` each way that best place a subsample of `src`;
-/// every result with its trimmed cost.
+/// Trimmed ICP of `src` onto `target` from the `keep_cells` translations of `start` on a
+/// (2 steps + 1)^3 grid of `radius` each way that best place a subsample of `src`
+/// (`rcp_geom::best_shifts`); every result with its trimmed cost.
 fn slide_search(
     src: &[[f32; 3]],
     target: &IcpTarget,
     start: RigidTransform,
     radius: f32,
-    steps: i32,
+    steps: u16,
     keep_cells: usize,
 ) -> Vec<(RigidTransform, f32)> {
     let keep = rcp_pose::net::ALIGNMENT_KEEP;
-    let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(src), keep);
-    let refine = |s: RigidTransform| {
-        let r = trimmed_icp(src, target, s, PLANE_ICP_ITERATIONS, keep);
-        (r, cost(&r))
+    let grid = ShiftGrid {
+        radius,
+        steps,
+        sample_points: 128,
+        starts: keep_cells,
     };
-    let stride = (src.len() / 128).max(1);
-    let sub: Vec<[f32; 3]> = src
-        .iter()
-        .step_by(stride)
-        .map(|p| start.apply(*p))
-        .collect();
-    let step = radius / steps as f32;
-    let mut scored = Vec::new();
-    let mut d = Vec::new();
-    for i in -steps..=steps {
-        for j in -steps..=steps {
-            for k in -steps..=steps {
-                if (i, j, k) == (0, 0, 0) {
-                    continue;
-                }
-                let c = [i as f32 * step, j as f32 * step, k as f32 * step];
-                d.clear();
-                d.extend(sub.iter().map(|p| {
-                    target
-                        .index
-                        .nearest([p[0] + c[0], p[1] + c[1], p[2] + c[2]])
-                        .1
-                        .sqrt()
-                }));
-                scored.push((c, trimmed_mean(&mut d, keep)));
-            }
-        }
-    }
-    scored.sort_by(|x, y| x.1.total_cmp(&y.1));
-    scored
-        .iter()
-        .take(keep_cells)
-        .map(|(c, _)| {
-            let shift = RigidTransform::new(
-                UnitQuaternion::identity(),
-                Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64),
-            );
-            refine(shift.compose(&start))
+    best_shifts(src, target, &start, &grid, keep)
+        .into_iter()
+        .map(|s| {
+            let r = trimmed_icp(src, target, s, PLANE_ICP_ITERATIONS, keep);
+            (r, target.trimmed_cost(&r.apply_all(src), keep))
         })
         .collect()
 }
@@ -141,11 +72,8 @@ fn profile(p: &rcp_io::PosePair, served: &RigidTransform, truth: &RigidTransform
                 RigidTransform::new(rot, served.translation * (1.0 - a) + truth.translation * a);
             let moved = t.apply_all(&p.src);
             let c = target.trimmed_cost(&moved, keep);
-            let (u1, i1) = unexplained(&moved, &p.tgt, 0.05, 0.08);
-            let (u2, i2) = unexplained(&p.tgt, &moved, 0.05, 0.08);
-            println!(
-                "  {label} a={a:.2}: trimmed {c:.4}  unexplained src {u1:.3} ({i1} in) tgt {u2:.3} ({i2} in)"
-            );
+            let (u1, u2) = unexplained_shares(&moved, &p.tgt);
+            println!("  {label} a={a:.2}: trimmed {c:.4}  unexplained src {u1:.3} tgt {u2:.3}");
         }
     }
 }
@@ -163,7 +91,7 @@ fn main() -> anyhow::Result<()> {
         .map(|s| s.parse())
         .transpose()?
         .unwrap_or(0.5);
-    let steps: i32 = std::env::var("STEPS")
+    let steps: u16 = std::env::var("STEPS")
         .ok()
         .map(|s| s.parse())
         .transpose()?
@@ -202,7 +130,8 @@ fn main() -> anyhow::Result<()> {
         let target = IcpTarget::new(&p.tgt, true);
         let visibility = |t: &RigidTransform| {
             let moved = t.apply_all(&p.src);
-            unexplained(&moved, &p.tgt, 0.05, 0.08).0 + unexplained(&p.tgt, &moved, 0.05, 0.08).0
+            let (u1, u2) = unexplained_shares(&moved, &p.tgt);
+            u1 + u2
         };
         let score = |t: &RigidTransform, c: f32| {
             if lambda > 0.0 {
