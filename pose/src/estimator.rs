@@ -201,13 +201,30 @@ pub const NEIGHBOURHOOD_GRID_DEG: [f64; 3] = [-45.0, 0.0, 45.0];
 /// Error(t) 0.0224 and 0.0495 without, 0.0168 and 0.0212 with it (Error(R) 0.77 and 1.18 deg
 /// against 0.78 and 1.14); radius 0.4 and 0.6 (step 0.1) gave the same, 10 starts instead of 5
 /// 0.0322 and 0.0209 (a wrong step placed better). `cargo build --release -p rcp-pose
-/// --example pose_slide`.
+/// --example pose_slide`. Once [`VISIBILITY_WEIGHT`] and [`RANKING_KEEP`] judged the steps
+/// (session 10; seeds 3000000, 5000000, 7000000; Error(R) deg / Error(t)), 5 starts gave
+/// 0.87 / 0.0165, 1.15 / 0.0211, 2.47 / 0.0425; 10 gave 0.77 / 0.0064, 1.11 / 0.0210,
+/// 2.62 / 0.0388; 20 gave 0.79 / 0.0064, 1.02 / 0.0198, 2.66 / 0.0312 (the rotation changes
+/// are two bookshelves already 24 and 48 deg off). Reports in `runs/eval-s10/`.
 pub const SLIDE_GRID: rcp_geom::ShiftGrid = rcp_geom::ShiftGrid {
     radius: 0.5,
     steps: 5,
     sample_points: 128,
-    starts: 5,
+    starts: 20,
 };
+
+/// Share of the matches that the last trimmed ICP, from the chosen answer, fits (the search
+/// fits [`crate::net::ALIGNMENT_KEEP`], 0.7). Two independent 70 % crops often share less
+/// than 70 % of the source, and the points the target lacks then pull a 70 % fit off by 1-2
+/// degrees even from the true pose; 0.7 finds the basins, this settles in them. Selection
+/// splits (seeds 3000000, 5000000, 7000000; 7 iterations; with 20 [`SLIDE_GRID`] starts;
+/// Error(R) deg / Error(t)): no polish 0.79 / 0.0064, 1.02 / 0.0198, 2.66 / 0.0312; 30 more
+/// alternations at 0.7 0.91 / 0.0064, 1.01 / 0.0203, 2.87 / 0.0294; 0.65 0.61 / 0.0038,
+/// 0.69 / 0.0179, 2.60 / 0.0273; 0.6 0.39 / 0.0026, 0.57 / 0.0170, 2.32 / 0.0272; 0.55
+/// 0.46 / 0.0028, 0.54 / 0.0173, 2.42 / 0.0277; 0.5 0.53 / 0.0030, 0.63 / 0.0176,
+/// 2.59 / 0.0292; 0.4 0.70 / 0.0035, 0.77 / 0.0185, 2.70 / 0.0300. Fitting 0.6 in the whole
+/// search instead gave 0.46 / 0.0025, 0.41 / 0.0169, 3.35 / 0.0324 (other basins).
+pub const POLISH_KEEP: f64 = 0.6;
 
 /// Weight of the visibility cost ([`visibility::unexplained`], a share of points) added to the
 /// trimmed alignment cost (a mean distance) when [`refine_with_plane_icp_from`] ranks the
@@ -288,7 +305,8 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// ([`largest_axis_angle_deg`]; [`default_rotation_range_deg`] is the trained range with
 /// [`ROTATION_RANGE_SLACK_DEG`]), or among all when none does. Among the answers turned at most
 /// [`VISIBILITY_TURN_DEG`] from it, the one of the lowest trimmed cost plus
-/// [`VISIBILITY_WEIGHT`] times the visibility cost wins.
+/// [`VISIBILITY_WEIGHT`] times the visibility cost wins, and a last trimmed ICP over the
+/// nearest [`POLISH_KEEP`] share settles it (unless that carries it out of the range).
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -300,9 +318,9 @@ pub fn refine_with_plane_icp(
 
 /// [`refine_with_plane_icp`] from several starts, each with its [`RESTART_ANGLES_DEG`] turns,
 /// the first also with its [`NEIGHBOURHOOD_GRID_DEG`] turns (2 starts: 52 refinements), and
-/// the best of those with its [`SLIDE_GRID`] shifts (5 more); the lowest trimmed alignment
+/// the best of those with its [`SLIDE_GRID`] shifts (20 more); the lowest trimmed alignment
 /// cost within `range_deg` (the first start, unrefined, included) and the visibility cost
-/// among the answers near it decide.
+/// among the answers near it decide, and the [`POLISH_KEEP`] fit settles the winner.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -393,7 +411,14 @@ fn refine_onto(
         .iter()
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .expect("the best is near itself");
-    Ok(best.0)
+    let polished = rcp_geom::trimmed_icp(src, target, best.0, PLANE_ICP_ITERATIONS, POLISH_KEEP);
+    // the polish settles the answer; it may not carry it out of the rotation range
+    let inside = |t: &RigidTransform| largest_axis_angle_deg(&t.rotation) <= range_deg;
+    Ok(if inside(&best.0) && !inside(&polished) {
+        best.0
+    } else {
+        polished
+    })
 }
 
 impl RcpPoseEstimator {
@@ -520,6 +545,26 @@ mod tests {
             off.angle_degrees(),
             off.translation.norm()
         );
+    }
+
+    /// Two 70 % crops of a training shape that share less than 70 % of the source: fitting
+    /// the nearest 70 % pulls the true pose 2 degrees off, the served refinement (whose last
+    /// fit keeps [`POLISH_KEEP`]) stays on it.
+    #[test]
+    fn crops_sharing_little_are_settled_by_the_polish() {
+        let p = generate_pose_pair(ShapeSplit::Train, 510);
+        let truth = crate::train::transform_of(&p).unwrap();
+        let off = |t: &RigidTransform| truth.inverse().compose(t).angle_degrees();
+        let target = rcp_geom::IcpTarget::new(&p.tgt, true);
+        let at_70 = rcp_geom::trimmed_icp(&p.src, &target, truth, PLANE_ICP_ITERATIONS, 0.7);
+        assert!(
+            off(&at_70) > 1.5,
+            "the case needs the polish: the 70 % fit stays {} deg from the truth",
+            off(&at_70)
+        );
+        let refined =
+            refine_with_plane_icp(&p.src, &p.tgt, &truth, default_rotation_range_deg()).unwrap();
+        assert!(off(&refined) < 0.5, "{} deg", off(&refined));
     }
 
     #[test]

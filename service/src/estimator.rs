@@ -121,7 +121,8 @@ pub enum EstimatorKind {
 pub enum PoseRefine {
     /// Trimmed point-to-plane ICP from the network's pose, from point-to-point ICP's, from 12
     /// single-axis turns of each and 26 grid turns of the network's, then from a grid of
-    /// shifts of the best, keeping the best-aligned result within the rotation range
+    /// shifts of the best, keeping the best-aligned result within the rotation range and
+    /// fitting it once more over the nearest 60 % of the points
     /// (`rcp_pose::RcpPoseEstimator::pose_refined_by_plane_icp`).
     Plane,
     /// The network's pose as it is.

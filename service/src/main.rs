@@ -65,8 +65,9 @@ struct Args {
     /// What follows the registration network for `pose` requests with `--estimator rcp`:
     /// `plane` runs trimmed point-to-plane ICP from its pose, from point-to-point ICP's, from
     /// 12 single-axis turns of each and 26 grid turns of the network's, then from the best
-    /// shifts of a translation grid around the best, and keeps the best-aligned result within
-    /// `--pose-rotation-range`; `icp` refines it with plain
+    /// shifts of a translation grid around the best, keeps the best-aligned result within
+    /// `--pose-rotation-range` and fits it once more over the nearest 60 % of the points;
+    /// `icp` refines it with plain
     /// point-to-point ICP; `none` returns it as is.
     #[arg(long, value_enum, default_value_t = PoseRefine::Plane)]
     pose_refine: PoseRefine,
