@@ -4,7 +4,8 @@
 //! independent 70 % plane crops, noise sigma 0.01 clipped at 0.05) cut from the meshes in
 //! MESH_DIR (`sim/fetch-meshes.sh MESH_DIR`; never Debian's libcgal-demo, reserved for the
 //! held-out evaluation), one mesh drawn per pair. Prints the network alone, ICP and the served
-//! pose (network + `pose_refined_by_plane_icp`), means and medians.
+//! pose (network + `pose_refined_by_plane_icp`), means and medians; with `ORACLE=1` also, for
+//! pairs over 5 degrees, the ranking cost of the served pose and of trimmed ICP from the truth.
 //! cargo build --release -p rcp-pose --example pose_meshes;
 //! target/release/examples/pose_meshes MESH_DIR [COUNT] [SEED] [ITERATIONS]
 use rcp_pose::estimator::RcpPoseEstimator;
@@ -77,6 +78,22 @@ fn main() -> anyhow::Result<()> {
             pair_errors(&net, &truth).error_r_deg,
             pair_errors(&icp_pose, &truth).error_r_deg
         );
+        if std::env::var("ORACLE").is_ok() && e.error_r_deg > 5.0 {
+            // search or cost? the served answer against trimmed ICP from the true pose, by the
+            // ranking cost (nearest half)
+            let target = rcp_geom::IcpTarget::new(&p.tgt, true);
+            let keep = rcp_pose::net::ALIGNMENT_KEEP;
+            let from_truth = rcp_geom::trimmed_icp(&p.src, &target, truth, 30, keep);
+            let cost = |t: &rcp_geom::RigidTransform| {
+                target.trimmed_cost(&t.apply_all(&p.src), rcp_pose::estimator::RANKING_KEEP)
+            };
+            println!(
+                "  cost served {:.4}, from the truth {:.4} ({:.2} deg off)",
+                cost(&out),
+                cost(&from_truth),
+                pair_errors(&from_truth, &truth).error_r_deg
+            );
+        }
         network.push(pair_errors(&net, &truth));
         icp.push(pair_errors(&icp_pose, &truth));
         served.push(e);
