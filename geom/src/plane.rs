@@ -92,17 +92,9 @@ pub fn point_to_plane_step(
 mod tests {
     use super::*;
 
+    /// Fibonacci sphere: even coverage, exact normals = the points.
     fn sphere(n: usize) -> Vec<[f32; 3]> {
-        // Fibonacci sphere: even coverage, exact normals = the points
-        let g = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-        (0..n)
-            .map(|i| {
-                let z = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
-                let r = (1.0 - z * z).sqrt();
-                let a = g * i as f32;
-                [r * a.cos(), r * a.sin(), z]
-            })
-            .collect()
+        crate::fibonacci_sphere(n)
     }
 
     #[test]

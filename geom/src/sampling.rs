@@ -79,6 +79,20 @@ pub fn gather_points(points: &[[f32; 3]], idx: &[u32]) -> Vec<[f32; 3]> {
     idx.iter().map(|&i| points[i as usize]).collect()
 }
 
+/// `n` points spread evenly over the unit sphere (a Fibonacci lattice along z): directions to
+/// probe a shape from, or a test sphere whose normals are its points.
+pub fn fibonacci_sphere(n: usize) -> Vec<[f32; 3]> {
+    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    (0..n)
+        .map(|i| {
+            let z = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+            let r = (1.0 - z * z).sqrt();
+            let a = golden * i as f32;
+            [r * a.cos(), r * a.sin(), z]
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

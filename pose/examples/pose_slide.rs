@@ -24,8 +24,8 @@ fn unexplained_shares(moved: &[[f32; 3]], tgt: &[[f32; 3]]) -> (f32, f32) {
     let dirs = visibility::hull_directions();
     let (mi, ti) = (KnnIndex::new(moved), KnnIndex::new(tgt));
     let (mh, th) = (
-        visibility::Hull::new(moved, &mi, &dirs),
-        visibility::Hull::new(tgt, &ti, &dirs),
+        visibility::Hull::new(moved, &mi, dirs),
+        visibility::Hull::new(tgt, &ti, dirs),
     );
     (
         th.unexplained_share(moved.iter().copied()),
@@ -78,6 +78,19 @@ fn profile(p: &rcp_io::PosePair, served: &RigidTransform, truth: &RigidTransform
     }
 }
 
+/// The environment variable `name` parsed, or `default` when it is unset.
+fn env_or<T>(name: &str, default: T) -> anyhow::Result<T>
+where
+    T: std::str::FromStr,
+    T::Err: std::error::Error + Send + Sync + 'static,
+{
+    Ok(std::env::var(name)
+        .ok()
+        .map(|s| s.parse())
+        .transpose()?
+        .unwrap_or(default))
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let count: u64 = args.get(1).map(|s| s.parse()).transpose()?.unwrap_or(30);
@@ -86,26 +99,10 @@ fn main() -> anyhow::Result<()> {
         .map(|s| s.parse())
         .transpose()?
         .unwrap_or(3_000_000);
-    let radius: f32 = std::env::var("RADIUS")
-        .ok()
-        .map(|s| s.parse())
-        .transpose()?
-        .unwrap_or(0.5);
-    let steps: u16 = std::env::var("STEPS")
-        .ok()
-        .map(|s| s.parse())
-        .transpose()?
-        .unwrap_or(5);
-    let cells: usize = std::env::var("CELLS")
-        .ok()
-        .map(|s| s.parse())
-        .transpose()?
-        .unwrap_or(5);
-    let lambda: f32 = std::env::var("LAMBDA")
-        .ok()
-        .map(|s| s.parse())
-        .transpose()?
-        .unwrap_or(0.0);
+    let radius: f32 = env_or("RADIUS", 0.5)?;
+    let steps: u16 = env_or("STEPS", 5)?;
+    let cells: usize = env_or("CELLS", 5)?;
+    let lambda: f32 = env_or("LAMBDA", 0.0)?;
     let est =
         RcpPoseEstimator::from_safetensors(std::path::Path::new("weights/rcp-pose.safetensors"))?;
     let keep = rcp_pose::net::ALIGNMENT_KEEP;

@@ -278,11 +278,16 @@ pub fn largest_axis_angle_deg(r: &UnitQuaternion<f64>) -> f64 {
     a.abs().max(b.abs()).max(c.abs()).to_degrees()
 }
 
+/// Whether `pose` turns at most `range_deg` about each axis ([`largest_axis_angle_deg`]).
+fn within_range(pose: &RigidTransform, range_deg: f64) -> bool {
+    largest_axis_angle_deg(&pose.rotation) <= range_deg
+}
+
 /// Index of the lowest cost among `candidates` (pose, cost) whose rotation lies within
 /// `range_deg` per axis ([`largest_axis_angle_deg`]); of the lowest overall when none does.
 /// None when empty.
 fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) -> Option<usize> {
-    let inside = |i: &usize| largest_axis_angle_deg(&candidates[*i].0.rotation) <= range_deg;
+    let inside = |i: &usize| within_range(&candidates[*i].0, range_deg);
     let lowest = |ok: &dyn Fn(&usize) -> bool| {
         (0..candidates.len())
             .filter(ok)
@@ -352,8 +357,8 @@ fn refine_onto(
     let keep = crate::net::ALIGNMENT_KEEP;
     let directions = visibility::hull_directions();
     let src_index = rcp_geom::KnnIndex::new(src);
-    let src_hull = visibility::Hull::new(src, &src_index, &directions);
-    let tgt_hull = visibility::Hull::new(target.points, &target.index, &directions);
+    let src_hull = visibility::Hull::new(src, &src_index, directions);
+    let tgt_hull = visibility::Hull::new(target.points, &target.index, directions);
     let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(src), RANKING_KEEP);
     let centroid = src
         .iter()
@@ -413,12 +418,13 @@ fn refine_onto(
         .expect("the best is near itself");
     let polished = rcp_geom::trimmed_icp(src, target, best.0, PLANE_ICP_ITERATIONS, POLISH_KEEP);
     // the polish settles the answer; it may not carry it out of the rotation range
-    let inside = |t: &RigidTransform| largest_axis_angle_deg(&t.rotation) <= range_deg;
-    Ok(if inside(&best.0) && !inside(&polished) {
-        best.0
-    } else {
-        polished
-    })
+    Ok(
+        if within_range(&best.0, range_deg) && !within_range(&polished, range_deg) {
+            best.0
+        } else {
+            polished
+        },
+    )
 }
 
 impl RcpPoseEstimator {

@@ -8,6 +8,7 @@
 
 use rcp_geom::nalgebra::Vector3;
 use rcp_geom::{KnnIndex, RigidTransform};
+use std::sync::LazyLock;
 
 /// Directions of the support polytope that stands for a cloud's hull.
 const HULL_DIRECTIONS: usize = 256;
@@ -28,17 +29,16 @@ pub struct Hull<'a> {
     index: &'a KnnIndex,
 }
 
-/// [`HULL_DIRECTIONS`] directions spread evenly over the sphere (a Fibonacci lattice).
-pub fn hull_directions() -> Vec<Vector3<f32>> {
-    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-    (0..HULL_DIRECTIONS)
-        .map(|i| {
-            let z = 1.0 - 2.0 * (i as f32 + 0.5) / HULL_DIRECTIONS as f32;
-            let r = (1.0 - z * z).sqrt();
-            let a = golden * i as f32;
-            Vector3::new(r * a.cos(), r * a.sin(), z)
-        })
-        .collect()
+/// [`HULL_DIRECTIONS`] directions spread evenly over the sphere (a Fibonacci lattice), built
+/// once: every refinement probes its hulls along the same directions.
+pub fn hull_directions() -> &'static [Vector3<f32>] {
+    static DIRECTIONS: LazyLock<Vec<Vector3<f32>>> = LazyLock::new(|| {
+        rcp_geom::fibonacci_sphere(HULL_DIRECTIONS)
+            .into_iter()
+            .map(Vector3::from)
+            .collect()
+    });
+    &DIRECTIONS
 }
 
 impl<'a> Hull<'a> {
@@ -123,7 +123,7 @@ mod tests {
         let cloud = box_surface([1.0, 1.0, 1.0], 12);
         let index = KnnIndex::new(&cloud);
         let dirs = hull_directions();
-        let hull = Hull::new(&cloud, &index, &dirs);
+        let hull = Hull::new(&cloud, &index, dirs);
         // the polytope holds the cube, a little larger: no direction is exactly an axis
         let centre = hull.depth([0.5, 0.5, 0.5]);
         assert!((0.5..0.55).contains(&centre), "{centre}");
@@ -145,7 +145,7 @@ mod tests {
             .collect();
         let (si, ti) = (KnnIndex::new(&src), KnnIndex::new(&tgt));
         let dirs = hull_directions();
-        let (sh, th) = (Hull::new(&src, &si, &dirs), Hull::new(&tgt, &ti, &dirs));
+        let (sh, th) = (Hull::new(&src, &si, dirs), Hull::new(&tgt, &ti, dirs));
         let truth = RigidTransform::identity();
         let at_truth = unexplained(&src, &sh, &tgt, &th, &truth);
         assert!(at_truth < 0.005, "{at_truth}");
