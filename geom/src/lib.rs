@@ -72,13 +72,10 @@ pub(crate) mod test_shapes {
         stretch: [f32; 3],
         bumps: [f32; 2],
     ) -> Vec<[f32; 3]> {
-        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-        (0..n)
-            .map(|i| {
-                let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
-                let r = (1.0 - y * y).sqrt();
-                let th = golden * i as f32;
-                let (x, z) = (r * th.cos(), r * th.sin());
+        // the lattice runs along y here: its z becomes y, its (x, y) become (x, z)
+        crate::fibonacci_sphere(n)
+            .into_iter()
+            .map(|[x, z, y]| {
                 let s = scale * (1.0 + bumps[0] * (3.0 * x).sin() * (2.0 * y).cos() + bumps[1] * z);
                 [
                     centre[0] + stretch[0] * s * x,
