@@ -180,17 +180,24 @@ pub const PLANE_ICP_ITERATIONS: usize = 30;
 
 /// Angles (degrees) by which [`refine_with_plane_icp`] also turns its start, about each axis
 /// through the source's centroid, both ways. Measured on 30 selection pairs (seed 3000000,
-/// shipped weights, 7 iterations, before [`NEIGHBOURHOOD_GRID_DEG`] and the rotation range),
+/// shipped weights, 7 iterations, before the grids of starts and the rotation range),
 /// mean Error(R): no restarts 11.6 deg, 30 5.5, 40 2.4, 45 2.5, 30 and 45 2.07; with 80 added
 /// the trimmed cost picks wrong, often symmetric, alignments (40 and 80: 19.6).
 pub const RESTART_ANGLES_DEG: [f64; 2] = [30.0, 45.0];
 
-/// Per-axis angles (degrees) of the grid of rotations Rx(a) Ry(b) Rz(c) (identity left out:
-/// 26 turns) by which [`refine_with_plane_icp_from`] also turns its first start about the
-/// source's centroid: combined turns of up to 86 degrees that the single-axis restarts miss.
-/// On their own they let the trimmed cost pick symmetric alignments (mean Error(R) 12.4 and
-/// 7.0 deg on the selection splits); with [`ROTATION_RANGE_SLACK_DEG`] they are what lowers it.
-pub const NEIGHBOURHOOD_GRID_DEG: [f64; 3] = [-45.0, 0.0, 45.0];
+/// Per-axis angles (degrees) of the grid of rotations Rx(a) Ry(b) Rz(c) (27 with the identity)
+/// from which [`refine_with_plane_icp_from`] also starts, each moved to put the source's
+/// centroid on the target's: the protocol turns each axis by at most 45 degrees, so every
+/// true pose lies within about 26 degrees of a grid rotation whatever the network answers. On
+/// the tail of pairs the network's pose is 60-90 degrees off, out of reach of turns about it.
+/// Session 11, four selection splits pooled (seeds 3000000, 5000000, 30 pairs each; 7000000,
+/// 50; 9000000, 100; 7 iterations; mean Error(R) deg / Error(t), pairs under 2 deg and 0.02):
+/// the network's pose turned by the grid {-45, 0, 45} (session 8's `NEIGHBOURHOOD_GRID_DEG`,
+/// 26 turns, the network's translation kept) gave 2.49 / 0.0244, 192 of 210 (with
+/// [`NETWORK_SHIFTS`]); this grid instead 2.11 / 0.0188, 193 (five search failures of
+/// 9000000 found, two bookshelves of 7000000 already off by a shelf turned); both 2.13 /
+/// 0.0238. Reports in `runs/eval-s11/`.
+pub const PROTOCOL_GRID_DEG: [f64; 3] = [-30.0, 0.0, 30.0];
 
 /// The grid of shifts by which [`refine_with_plane_icp_from`] also moves the best of its
 /// refined poses, refining again from the [`rcp_geom::ShiftGrid::starts`] best placed: shapes
@@ -212,6 +219,17 @@ pub const SLIDE_GRID: rcp_geom::ShiftGrid = rcp_geom::ShiftGrid {
     sample_points: 128,
     starts: 20,
 };
+
+/// The shifts by which [`refine_with_plane_icp_from`] also moves its first start (the
+/// network's pose) before refining it: on real meshes the network's rotation is often within
+/// 20 degrees while its translation is 0.4 off, and trimmed ICP from there turns into a wrong
+/// basin before the shifts of [`SLIDE_GRID`], which move only the best refined answer, can
+/// help. Session 11 (`pose/examples/pose_meshes.rs`, 40 pairs of seed 0 cut from the meshes
+/// of `sim/fetch-meshes.sh`; Error(R) deg / Error(t), pairs under 2 deg and 0.02): without
+/// 2.61 / 0.0247, 38 of 40; shifting the refined network pose instead 1.58 / 0.0136, 39; this
+/// 0.46 / 0.0031, 40. Pooled selection splits (as for [`PROTOCOL_GRID_DEG`]): 2.73 / 0.0251,
+/// 191 of 210 without, 2.49 / 0.0244, 192 with it.
+pub const NETWORK_SHIFTS: rcp_geom::ShiftGrid = SLIDE_GRID;
 
 /// Share of the matches that the last trimmed ICP, from the chosen answer, fits (the search
 /// fits [`crate::net::ALIGNMENT_KEEP`], 0.7). Two independent 70 % crops often share less
@@ -278,6 +296,22 @@ pub fn largest_axis_angle_deg(r: &UnitQuaternion<f64>) -> f64 {
     a.abs().max(b.abs()).max(c.abs()).to_degrees()
 }
 
+/// Rx(a) Ry(b) Rz(c), angles in degrees: the composition of rcp-sim's protocol.
+fn rxyz_deg(a: f64, b: f64, c: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::x_axis(), a.to_radians())
+        * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), b.to_radians())
+        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), c.to_radians())
+}
+
+/// The mean of `points`.
+fn mean_point(points: &[[f32; 3]]) -> Vector3<f64> {
+    points
+        .iter()
+        .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .sum::<Vector3<f64>>()
+        / points.len() as f64
+}
+
 /// Whether `pose` turns at most `range_deg` about each axis ([`largest_axis_angle_deg`]).
 fn within_range(pose: &RigidTransform, range_deg: f64) -> bool {
     largest_axis_angle_deg(&pose.rotation) <= range_deg
@@ -302,9 +336,10 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// share of the matches along the target's normals, so the part of the source the target
 /// lacks (the protocol keeps 70 % of each cloud) does not pull the pose, and the clouds can
 /// slide along their surfaces. It runs from `start`, from `start` turned by each of
-/// [`RESTART_ANGLES_DEG`] about each axis (12 starts) and by each rotation of
-/// [`NEIGHBOURHOOD_GRID_DEG`] (26 starts), in parallel, then from the best of those moved by
-/// the best shifts of [`SLIDE_GRID`]. The best is the lowest trimmed alignment cost (nearest
+/// [`RESTART_ANGLES_DEG`] about each axis (12 starts) and from each rotation of
+/// [`PROTOCOL_GRID_DEG`] with the centroids put together (27 starts), in parallel, then from
+/// the best of those moved by the best shifts of [`SLIDE_GRID`] and from `start` itself moved
+/// by those of [`NETWORK_SHIFTS`]. The best is the lowest trimmed alignment cost (nearest
 /// [`RANKING_KEEP`] share), `start` itself included, among the answers whose rotation lies
 /// within `range_deg` per axis
 /// ([`largest_axis_angle_deg`]; [`default_rotation_range_deg`] is the trained range with
@@ -322,10 +357,11 @@ pub fn refine_with_plane_icp(
 }
 
 /// [`refine_with_plane_icp`] from several starts, each with its [`RESTART_ANGLES_DEG`] turns,
-/// the first also with its [`NEIGHBOURHOOD_GRID_DEG`] turns (2 starts: 52 refinements), and
-/// the best of those with its [`SLIDE_GRID`] shifts (20 more); the lowest trimmed alignment
-/// cost within `range_deg` (the first start, unrefined, included) and the visibility cost
-/// among the answers near it decide, and the [`POLISH_KEEP`] fit settles the winner.
+/// and from the [`PROTOCOL_GRID_DEG`] rotations (2 starts: 53 refinements); then the best of
+/// those with its [`SLIDE_GRID`] shifts and the first start with its [`NETWORK_SHIFTS`]; the
+/// lowest trimmed alignment cost within `range_deg` (the first start, unrefined, included)
+/// and the visibility cost among the answers near it decide, and the [`POLISH_KEEP`] fit
+/// settles the winner.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -360,34 +396,29 @@ fn refine_onto(
     let src_hull = visibility::Hull::new(src, &src_index, directions);
     let tgt_hull = visibility::Hull::new(target.points, &target.index, directions);
     let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(src), RANKING_KEEP);
-    let centroid = src
-        .iter()
-        .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        .sum::<Vector3<f64>>()
-        / src.len() as f64;
+    let centroid = mean_point(src);
     // the source turned about its centroid, then moved by the start
     let turned = |g: &RigidTransform, turn: UnitQuaternion<f64>| {
         g.compose(&RigidTransform::new(turn, centroid - turn * centroid))
     };
     let mut starts = given.to_vec();
+    // the protocol's range of rotations, whatever the network's pose, with the centroids put
+    // together
+    let target_centroid = mean_point(target.points);
+    for a in PROTOCOL_GRID_DEG {
+        for b in PROTOCOL_GRID_DEG {
+            for c in PROTOCOL_GRID_DEG {
+                let r = rxyz_deg(a, b, c);
+                starts.push(RigidTransform::new(r, target_centroid - r * centroid));
+            }
+        }
+    }
     for g in given {
         for angle in RESTART_ANGLES_DEG {
             for axis in [Vector3::x(), Vector3::y(), Vector3::z()] {
                 for sign in [-1.0, 1.0] {
                     let turn = UnitQuaternion::from_scaled_axis(axis * (sign * angle.to_radians()));
                     starts.push(turned(g, turn));
-                }
-            }
-        }
-    }
-    for a in NEIGHBOURHOOD_GRID_DEG {
-        for b in NEIGHBOURHOOD_GRID_DEG {
-            for c in NEIGHBOURHOOD_GRID_DEG {
-                let turn = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), a.to_radians())
-                    * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), b.to_radians())
-                    * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), c.to_radians());
-                if turn.angle() > 0.0 {
-                    starts.push(turned(start, turn));
                 }
             }
         }
@@ -399,7 +430,14 @@ fn refine_onto(
     let mut candidates = vec![(*start, cost(start))];
     candidates.par_extend(starts.par_iter().map(refine));
     let best = lowest_cost_in_range(&candidates, range_deg).expect("the start is a candidate");
-    let slides = rcp_geom::best_shifts(src, target, &candidates[best].0, &SLIDE_GRID, keep);
+    let mut slides = rcp_geom::best_shifts(src, target, &candidates[best].0, &SLIDE_GRID, keep);
+    slides.extend(rcp_geom::best_shifts(
+        src,
+        target,
+        start,
+        &NETWORK_SHIFTS,
+        keep,
+    ));
     candidates.par_extend(slides.par_iter().map(refine));
     let best = lowest_cost_in_range(&candidates, range_deg).expect("the start is a candidate");
     // among the poses turned little from the best, the visibility cost also counts
@@ -433,7 +471,7 @@ impl RcpPoseEstimator {
     /// selection splits of 30 pairs (seeds 3000000 and 5000000, 7 iterations), mean Error(R)
     /// with the single-axis restarts only (session 7): from the network's pose alone 2.07 and
     /// 2.81 deg, from ICP's alone 7.08 and 8.50, from both 1.64 and 1.66 (Error(t) 0.043 and
-    /// 0.044, 2 and 1 pairs over 5 deg); with the [`NEIGHBOURHOOD_GRID_DEG`] turns and the
+    /// 0.044, 2 and 1 pairs over 5 deg); with session 8's grid turns of the network's pose and the
     /// rotation range ([`ROTATION_RANGE_SLACK_DEG`]) 0.77 and 1.18 (Error(t) 0.022 and 0.050,
     /// none over 5 deg; grids of 30, 60 and 5 levels to 45 gave 1.60 and 1.04, 0.92 and 1.13,
     /// 0.87 and 1.07). `cargo build --release -p rcp-pose --example pose_search`.
@@ -471,21 +509,15 @@ mod tests {
     use super::*;
     use rcp_sim::{ShapeSplit, generate_pose_pair};
 
-    fn rxyz(a: f64, b: f64, c: f64) -> UnitQuaternion<f64> {
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), a.to_radians())
-            * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), b.to_radians())
-            * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), c.to_radians())
-    }
-
     #[test]
     fn largest_axis_angle_reads_the_protocols_composition() {
         for (a, b, c) in [(10.0, -44.0, 30.0), (-50.0, 5.0, 20.0), (0.0, 0.0, -45.0)] {
             let want = f64::max(f64::abs(a), f64::max(f64::abs(b), f64::abs(c)));
-            let got = largest_axis_angle_deg(&rxyz(a, b, c));
+            let got = largest_axis_angle_deg(&rxyz_deg(a, b, c));
             assert!((got - want).abs() < 1e-9, "{a} {b} {c}: {got}");
         }
         // a half turn is outside any range the protocol draws from
-        assert!(largest_axis_angle_deg(&rxyz(0.0, 0.0, 180.0)) > 170.0);
+        assert!(largest_axis_angle_deg(&rxyz_deg(0.0, 0.0, 180.0)) > 170.0);
     }
 
     /// An exact copy turned 80 degrees about z, refined from a 40-degree start: within the
@@ -494,9 +526,9 @@ mod tests {
     #[test]
     fn the_rotation_range_bounds_the_answer_and_180_lifts_it() {
         let src = generate_pose_pair(ShapeSplit::Validation, 11).src;
-        let truth = RigidTransform::new(rxyz(0.0, 0.0, 80.0), Vector3::new(0.1, 0.0, 0.0));
+        let truth = RigidTransform::new(rxyz_deg(0.0, 0.0, 80.0), Vector3::new(0.1, 0.0, 0.0));
         let tgt = truth.apply_all(&src);
-        let start = RigidTransform::new(rxyz(0.0, 0.0, 40.0), Vector3::zeros());
+        let start = RigidTransform::new(rxyz_deg(0.0, 0.0, 40.0), Vector3::zeros());
         let bounded =
             refine_with_plane_icp(&src, &tgt, &start, default_rotation_range_deg()).unwrap();
         assert!(largest_axis_angle_deg(&bounded.rotation) <= default_rotation_range_deg());
@@ -510,18 +542,20 @@ mod tests {
         );
     }
 
-    /// A staircase of `steps` steps (tread and riser 0.3, 0.6 wide), sampled every 0.03.
+    /// A staircase of `steps` steps (tread and riser 0.3, 0.6 wide), 200 random points on each
+    /// tread and riser: a regular lattice would match itself shifted by whole spacings.
     fn staircase(steps: usize) -> Vec<[f32; 3]> {
-        let (run, d) = (0.3f32, 0.03f32);
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (run, width) = (0.3f32, 0.6f32);
         let mut points = Vec::new();
         for i in 0..steps {
             let base = i as f32 * run;
-            for a in 0..10 {
-                for z in 0..20 {
-                    let (a, z) = (a as f32 * d, z as f32 * d);
-                    points.push([base + a, base + run, z]); // tread
-                    points.push([base, base + a, z]); // riser
-                }
+            for _ in 0..200 {
+                let (a, z) = (rng.random_range(0.0..run), rng.random_range(0.0..width));
+                points.push([base + a, base + run, z]); // tread
+                let (a, z) = (rng.random_range(0.0..run), rng.random_range(0.0..width));
+                points.push([base, base + a, z]); // riser
             }
         }
         points
@@ -532,7 +566,7 @@ mod tests {
     #[test]
     fn a_repeating_shape_started_a_step_off_is_moved_back() {
         let src = staircase(3);
-        let truth = RigidTransform::new(rxyz(10.0, -5.0, 20.0), Vector3::new(0.1, -0.2, 0.05));
+        let truth = RigidTransform::new(rxyz_deg(10.0, -5.0, 20.0), Vector3::new(0.1, -0.2, 0.05));
         let tgt = truth.apply_all(&src);
         let step = RigidTransform::new(UnitQuaternion::identity(), Vector3::new(0.3, 0.3, 0.0));
         let start = truth.compose(&step);
@@ -547,6 +581,48 @@ mod tests {
         let off = truth.inverse().compose(&refined);
         assert!(
             off.angle_degrees() < 0.5 && off.translation.norm() < 0.01,
+            "{} deg, {} off",
+            off.angle_degrees(),
+            off.translation.norm()
+        );
+    }
+
+    /// A training pair started with the rotation 73 degrees off (the translation right): the
+    /// turns about the start end 23 degrees off, a [`PROTOCOL_GRID_DEG`] start finds the truth.
+    #[test]
+    fn a_start_turned_far_off_is_overruled_by_the_protocol_grid() {
+        let p = generate_pose_pair(ShapeSplit::Train, 617);
+        let truth = crate::train::transform_of(&p).unwrap();
+        let turn = UnitQuaternion::from_scaled_axis(Vector3::new(0.9, -0.9, 0.0));
+        let start = RigidTransform::new(turn * truth.rotation, truth.translation);
+        let refined =
+            refine_with_plane_icp(&p.src, &p.tgt, &start, default_rotation_range_deg()).unwrap();
+        let off = truth.inverse().compose(&refined);
+        assert!(
+            off.angle_degrees() < 1.0 && off.translation.norm() < 0.01,
+            "{} deg, {} off",
+            off.angle_degrees(),
+            off.translation.norm()
+        );
+    }
+
+    /// A training pair started with the rotation 10 degrees off and the translation 0.4 off:
+    /// refined as it is, the start turns into a wrong basin 33 degrees away, and the best
+    /// answer's shifts do not bring it back; the start's own shifts ([`NETWORK_SHIFTS`]) do.
+    #[test]
+    fn a_start_far_off_in_translation_is_shifted_before_it_is_refined() {
+        let p = generate_pose_pair(ShapeSplit::Train, 500);
+        let truth = crate::train::transform_of(&p).unwrap();
+        let turn = UnitQuaternion::from_scaled_axis(Vector3::new(0.1, -0.1, 0.1));
+        let start = RigidTransform::new(
+            turn * truth.rotation,
+            truth.translation + Vector3::new(0.0, 0.0, 0.4),
+        );
+        let refined =
+            refine_with_plane_icp(&p.src, &p.tgt, &start, default_rotation_range_deg()).unwrap();
+        let off = truth.inverse().compose(&refined);
+        assert!(
+            off.angle_degrees() < 1.0 && off.translation.norm() < 0.01,
             "{} deg, {} off",
             off.angle_degrees(),
             off.translation.norm()
@@ -576,16 +652,16 @@ mod tests {
     #[test]
     fn a_cheaper_pose_outside_the_rotation_range_loses_unless_none_is_inside() {
         let pose = |r| RigidTransform::new(r, Vector3::zeros());
-        let near = (pose(rxyz(20.0, 0.0, 0.0)), 0.03);
-        let flipped = (pose(rxyz(0.0, 0.0, 170.0)), 0.02);
+        let near = (pose(rxyz_deg(20.0, 0.0, 0.0)), 0.03);
+        let flipped = (pose(rxyz_deg(0.0, 0.0, 170.0)), 0.02);
         let range = 55.0;
         assert_eq!(lowest_cost_in_range(&[flipped, near], range), Some(1));
-        let also_near = (pose(rxyz(0.0, -50.0, 10.0)), 0.025);
+        let also_near = (pose(rxyz_deg(0.0, -50.0, 10.0)), 0.025);
         assert_eq!(
             lowest_cost_in_range(&[flipped, near, also_near], range),
             Some(2)
         );
-        let far = (pose(rxyz(90.0, 0.0, 0.0)), 0.04);
+        let far = (pose(rxyz_deg(90.0, 0.0, 0.0)), 0.04);
         assert_eq!(lowest_cost_in_range(&[far, flipped], range), Some(1));
         assert_eq!(lowest_cost_in_range(&[], range), None);
     }
