@@ -254,8 +254,13 @@ pub const POLISH_KEEP: f64 = 0.6;
 /// 1.14 / 0.0210, 4.93 / 0.0435. Ranking all candidates with it instead moved rotations too:
 /// weight 0.1 gave 0.76 / 0.0169, 1.25 / 0.0226, 2.87 / 0.0472; 0.3 gave 0.76 / 0.0169,
 /// 1.25 / 0.0226, 4.28 / 0.0382 (with pairs turned to 26 and 58 deg); 1.0 gave
-/// 0.76 / 0.0169, 1.33 / 0.0281, 4.01 / 0.0385. Reports in `runs/eval-s9/pose/`.
-pub const VISIBILITY_WEIGHT: f32 = 0.3;
+/// 0.76 / 0.0169, 1.33 / 0.0281, 4.01 / 0.0385. Reports in `runs/eval-s9/pose/`. Session 11,
+/// four selection splits pooled (as for [`PROTOCOL_GRID_DEG`], 210 pairs; Error(R) deg /
+/// Error(t), pairs under 2 deg and 0.02): 0.3 gave 2.11 / 0.0188, 193; 1.0 2.09 / 0.0154, 194;
+/// 3.0 2.09 / 0.0160, 194; 1.0 with [`visibility::HULL_MARGIN`] 0.02 instead of 0.05
+/// 2.09 / 0.0130, 194 (a bookshelf and a sofa slid 0.3-0.5 brought back or closer); the real
+/// meshes of seed 0 the same with all four (`runs/eval-s11/sel-*-vw*`).
+pub const VISIBILITY_WEIGHT: f32 = 1.0;
 
 /// Share of the moved source whose nearest distances the cost that ranks the refined poses
 /// averages (ICP itself fits [`crate::net::ALIGNMENT_KEEP`], 0.7): two independent 70 % crops

@@ -13,9 +13,12 @@ use std::sync::LazyLock;
 /// Directions of the support polytope that stands for a cloud's hull.
 const HULL_DIRECTIONS: usize = 256;
 
-/// How deep inside the other cloud's hull a point must lie to count: the protocol's noise
-/// (sigma 0.01, clipped at 0.05) blurs the crop's edge.
-pub const HULL_MARGIN: f32 = 0.05;
+/// How deep inside the other cloud's hull a point must lie to count. The protocol's noise
+/// (sigma 0.01, clipped at 0.05) pushes the hull's planes out, so a crop's edge lies about
+/// that much inside them; the end face of a slid shape lies right at the edge. Session 11
+/// (four selection splits, 210 pairs, with [`crate::estimator::VISIBILITY_WEIGHT`] 1.0):
+/// 0.05 gave Error(t) 0.0154, 0.02 0.0130 (Error(R) 2.09 deg both).
+pub const HULL_MARGIN: f32 = 0.02;
 
 /// How far from every point of the other cloud a point inside its hull must lie to count as
 /// unexplained: about twice the spacing of 2048 points on a unit-sized shape plus noise.
