@@ -9,7 +9,9 @@
 use rayon::prelude::*;
 use rcp_geom::nalgebra::{UnitQuaternion, Vector3};
 use rcp_geom::{IcpTarget, KnnIndex, RigidTransform, trimmed_icp, trimmed_mean};
-use rcp_pose::estimator::{PLANE_ICP_ITERATIONS, RcpPoseEstimator};
+use rcp_pose::estimator::{
+    PLANE_ICP_ITERATIONS, RcpPoseEstimator, largest_axis_angle_deg, mean_point, rxyz_deg,
+};
 use rcp_pose::metrics::{PairErrors, pair_errors};
 use rcp_sim::{ShapeSplit, generate_pose_pair};
 
@@ -57,25 +59,6 @@ struct Candidate {
     excess: f64,
 }
 
-/// How far the largest per-axis angle of `r` = Rx(a) Ry(b) Rz(c) exceeds the protocol's 45.
-fn range_excess(r: &UnitQuaternion<f64>) -> f64 {
-    // nalgebra's euler_angles read R = Rz Ry Rx; R^T = Rz(-c) Ry(-b) Rx(-a)
-    let (a, b, c) = r.inverse().euler_angles();
-    [a, b, c]
-        .iter()
-        .map(|x| x.abs().to_degrees())
-        .fold(0.0, f64::max)
-        - 45.0
-}
-
-fn centroid(points: &[[f32; 3]]) -> Vector3<f64> {
-    points
-        .iter()
-        .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        .sum::<Vector3<f64>>()
-        / points.len() as f64
-}
-
 /// `g` after turning the source by `turn` about its centroid `c`.
 fn turned(g: &RigidTransform, turn: UnitQuaternion<f64>, c: Vector3<f64>) -> RigidTransform {
     g.compose(&RigidTransform::new(turn, c - turn * c))
@@ -102,9 +85,7 @@ fn grid_turns(angles: &[f64]) -> Vec<UnitQuaternion<f64>> {
     for &a in angles {
         for &b in angles {
             for &c in angles {
-                let r = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), a.to_radians())
-                    * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), b.to_radians())
-                    * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), c.to_radians());
+                let r = rxyz_deg(a, b, c);
                 if r.angle() > 1e-9 {
                     v.push(r);
                 }
@@ -229,7 +210,7 @@ fn main() -> anyhow::Result<()> {
         )
         .ok()
         .map(|r| r.transform);
-        let (cs, ct) = (centroid(&p.src), centroid(&p.tgt));
+        let (cs, ct) = (mean_point(&p.src), mean_point(&p.tgt));
         let mut starts = vec![(network, Origin::Given)];
         starts.extend(icp.map(|t| (t, Origin::Given)));
         for t in axis_turns() {
@@ -267,7 +248,7 @@ fn main() -> anyhow::Result<()> {
                 origin: *o,
                 cost: target.trimmed_cost(&pose.apply_all(&p.src), keep),
                 reverse: reverse_cost(&p.src, &p.tgt, &pose, keep),
-                excess: range_excess(&pose.rotation),
+                excess: largest_axis_angle_deg(&pose.rotation) - 45.0,
             }
         };
         let mut cands = vec![refine(&(network, Origin::Network))];

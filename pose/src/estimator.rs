@@ -302,14 +302,14 @@ pub fn largest_axis_angle_deg(r: &UnitQuaternion<f64>) -> f64 {
 }
 
 /// Rx(a) Ry(b) Rz(c), angles in degrees: the composition of rcp-sim's protocol.
-fn rxyz_deg(a: f64, b: f64, c: f64) -> UnitQuaternion<f64> {
+pub fn rxyz_deg(a: f64, b: f64, c: f64) -> UnitQuaternion<f64> {
     UnitQuaternion::from_axis_angle(&Vector3::x_axis(), a.to_radians())
         * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), b.to_radians())
         * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), c.to_radians())
 }
 
-/// The mean of `points`.
-fn mean_point(points: &[[f32; 3]]) -> Vector3<f64> {
+/// The mean of `points` (a cloud's centroid).
+pub fn mean_point(points: &[[f32; 3]]) -> Vector3<f64> {
     points
         .iter()
         .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
@@ -514,6 +514,17 @@ mod tests {
     use super::*;
     use rcp_sim::{ShapeSplit, generate_pose_pair};
 
+    /// Asserts that `refined` lies under `max_deg` and 0.01 from `truth`.
+    fn assert_lands_on(truth: &RigidTransform, refined: &RigidTransform, max_deg: f64) {
+        let off = truth.inverse().compose(refined);
+        assert!(
+            off.angle_degrees() < max_deg && off.translation.norm() < 0.01,
+            "{} deg, {} off",
+            off.angle_degrees(),
+            off.translation.norm()
+        );
+    }
+
     #[test]
     fn largest_axis_angle_reads_the_protocols_composition() {
         for (a, b, c) in [(10.0, -44.0, 30.0), (-50.0, 5.0, 20.0), (0.0, 0.0, -45.0)] {
@@ -583,13 +594,7 @@ mod tests {
         );
         let refined =
             refine_with_plane_icp(&src, &tgt, &start, default_rotation_range_deg()).unwrap();
-        let off = truth.inverse().compose(&refined);
-        assert!(
-            off.angle_degrees() < 0.5 && off.translation.norm() < 0.01,
-            "{} deg, {} off",
-            off.angle_degrees(),
-            off.translation.norm()
-        );
+        assert_lands_on(&truth, &refined, 0.5);
     }
 
     /// A training pair started with the rotation 73 degrees off (the translation right): the
@@ -602,13 +607,7 @@ mod tests {
         let start = RigidTransform::new(turn * truth.rotation, truth.translation);
         let refined =
             refine_with_plane_icp(&p.src, &p.tgt, &start, default_rotation_range_deg()).unwrap();
-        let off = truth.inverse().compose(&refined);
-        assert!(
-            off.angle_degrees() < 1.0 && off.translation.norm() < 0.01,
-            "{} deg, {} off",
-            off.angle_degrees(),
-            off.translation.norm()
-        );
+        assert_lands_on(&truth, &refined, 1.0);
     }
 
     /// A training pair started with the rotation 10 degrees off and the translation 0.4 off:
@@ -625,13 +624,7 @@ mod tests {
         );
         let refined =
             refine_with_plane_icp(&p.src, &p.tgt, &start, default_rotation_range_deg()).unwrap();
-        let off = truth.inverse().compose(&refined);
-        assert!(
-            off.angle_degrees() < 1.0 && off.translation.norm() < 0.01,
-            "{} deg, {} off",
-            off.angle_degrees(),
-            off.translation.norm()
-        );
+        assert_lands_on(&truth, &refined, 1.0);
     }
 
     /// Two 70 % crops of a training shape that share less than 70 % of the source: fitting
