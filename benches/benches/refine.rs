@@ -7,7 +7,9 @@
 //!   session-7 refinement), and without it and the body merges.
 //! - `refine/pose`: `rcp_pose::estimator::refine_with_plane_icp_from` (`rcpd --pose-refine
 //!   plane`: 52 starts, the default rotation range) from the shipped pose network's
-//!   7-iteration pose and ICP's on a 2048-point validation pair.
+//!   7-iteration pose and ICP's on a 2048-point validation pair (`plane-served`, whose answer
+//!   the first search settles), and from the identity on a training pair whose first answer is
+//!   doubted, so the second search runs too (`plane-doubted`).
 //!
 //! `RAYON_NUM_THREADS=1 cargo bench -p rcp-benches --bench refine` (one thread: one rcpd worker)
 
@@ -15,7 +17,7 @@ use std::hint::black_box;
 use std::path::Path;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use rcp_geom::{IcpParams, icp};
+use rcp_geom::{IcpParams, RigidTransform, icp};
 use rcp_geom::{PatchRefineParams, refine_flow_by_patches};
 use rcp_model::RcpFlowEstimator;
 use rcp_pose::RcpPoseEstimator;
@@ -98,6 +100,21 @@ fn pose(c: &mut Criterion) {
         b.iter(|| {
             black_box(refine_with_plane_icp_from(
                 &pair.src, &pair.tgt, &starts, range,
+            ))
+        })
+    });
+    // training pair 706 from the identity: the first search slides and its answer is doubted
+    // (the estimator's test `an_answer_that_breaks_the_one_cut_is_searched_again`), so this
+    // times both searches
+    let doubted = generate_pose_pair(ShapeSplit::Train, 706);
+    let identity = [RigidTransform::identity()];
+    g.bench_function("plane-doubted/2048", |b| {
+        b.iter(|| {
+            black_box(refine_with_plane_icp_from(
+                &doubted.src,
+                &doubted.tgt,
+                &identity,
+                range,
             ))
         })
     });

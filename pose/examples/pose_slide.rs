@@ -27,10 +27,7 @@ fn unexplained_shares(moved: &[[f32; 3]], tgt: &[[f32; 3]]) -> (f32, f32) {
         visibility::Hull::new(moved, &mi, dirs),
         visibility::Hull::new(tgt, &ti, dirs),
     );
-    (
-        th.unexplained_share(moved.iter().copied()),
-        mh.unexplained_share(tgt.iter().copied()),
-    )
+    (th.unexplained_share(moved), mh.unexplained_share(tgt))
 }
 
 /// Trimmed ICP of `src` onto `target` from the `keep_cells` translations of `start` on a

@@ -244,7 +244,7 @@ pub const NETWORK_SHIFTS: rcp_geom::ShiftGrid = SLIDE_GRID;
 /// search instead gave 0.46 / 0.0025, 0.41 / 0.0169, 3.35 / 0.0324 (other basins).
 pub const POLISH_KEEP: f64 = 0.6;
 
-/// Weight of the visibility cost ([`visibility::unexplained`], a share of points) added to the
+/// Weight of the visibility cost ([`visibility::Hulls::unexplained`], a share of points) added to the
 /// trimmed alignment cost (a mean distance) when [`refine_with_plane_icp_from`] ranks the
 /// candidates turned at most [`VISIBILITY_TURN_DEG`] from its best: the step of a repeating
 /// shape that the trimmed cost cannot choose leaves points of one crop inside the other's hull
@@ -271,6 +271,47 @@ pub const VISIBILITY_WEIGHT: f32 = 1.0;
 /// 0.86 / 0.0165, 1.15 / 0.0210, 3.07 / 0.0403; 0.5 gave 0.87 / 0.0165, 1.15 / 0.0211,
 /// 2.47 / 0.0425 (bookshelves turned 56 and 64 deg came back to 4 and 24).
 pub const RANKING_KEEP: f64 = 0.5;
+
+/// The cut cost ([`visibility::Hulls::uncut`], a share of points) above which the answer of the first
+/// search is doubted and [`refine_with_plane_icp_from`] searches again. Each crop of the
+/// protocol is cut by one plane, so at the true pose the points one cloud lacks lie beyond
+/// one plane past the other; a pose slid along a repeating shape or turned onto a near
+/// symmetry leaves them on two sides. Session 12, three selection splits (seeds 5000000,
+/// 7000000 and 9000000, 180 pairs, the first search alone, 1024 directions): the true pose,
+/// refined, scored at most 0.0014 and the failures of the first search 0.0021 to 0.21. The
+/// answer is measured along [`visibility::CUT_CHECK_DIRECTIONS`] (`pose_diagnose` prints
+/// both poses' costs).
+pub const CUT_DOUBT: f32 = 0.0015;
+
+/// Weight of the cut cost added to the trimmed alignment cost ([`RANKING_KEEP`]) when the second
+/// search ranks its candidates.
+pub const CUT_WEIGHT: f32 = 1.0;
+
+/// Share of the matches that the second search's ICP fits: from the true pose a 70 % fit
+/// ([`crate::net::ALIGNMENT_KEEP`]) slides 0.03 along the shapes the first search fails on,
+/// and from a start 0.1 off it slides back to the wrong step; 0.6 stays.
+pub const SECOND_SEARCH_KEEP: f64 = 0.6;
+
+/// The shifts of each [`PROTOCOL_GRID_DEG`] start that the second search shortlists by the
+/// trimmed cost of a subsample (nearest [`RANKING_KEEP`]): the centroid-matched translation of
+/// a grid start is often 0.2-0.4 off on partial crops, and ICP from there slides.
+pub const SECOND_SEARCH_SHIFTS: rcp_geom::ShiftGrid = rcp_geom::ShiftGrid {
+    radius: 0.5,
+    steps: 4,
+    sample_points: 64,
+    starts: 8,
+};
+
+/// How many of each shortlist, ranked again by the full second-search cost (trimmed plus
+/// [`CUT_WEIGHT`] times the cut cost), the second search refines.
+pub const SECOND_SEARCH_REFINED_SHIFTS: usize = 3;
+
+/// How many [`SLIDE_GRID`] shifts of the second search's best it shortlists by the subsample's
+/// trimmed cost before ranking them by the full cost and refining the best
+/// [`SLIDE_GRID`]`.starts`. Of the 1330 shifts of the slid answer of seed 9000032, the first
+/// that a 60 % fit brings back to the right step ranks 49th by the subsample's 70 % trimmed
+/// cost (the first search's ranking), 3rd at 50 %, and first by the full cost with the cut.
+pub const SECOND_SEARCH_SLIDE_SHORTLIST: usize = 64;
 
 /// How far (degrees) a candidate's rotation may lie from the best one's for the visibility
 /// cost to rank it ([`VISIBILITY_WEIGHT`]): it settles translations, not turns.
@@ -351,7 +392,11 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// [`ROTATION_RANGE_SLACK_DEG`]), or among all when none does. Among the answers turned at most
 /// [`VISIBILITY_TURN_DEG`] from it, the one of the lowest trimmed cost plus
 /// [`VISIBILITY_WEIGHT`] times the visibility cost wins, and a last trimmed ICP over the
-/// nearest [`POLISH_KEEP`] share settles it (unless that carries it out of the range).
+/// nearest [`POLISH_KEEP`] share settles it (unless that carries it out of the range). When
+/// that answer leaves points of one crop that the other lacks on two sides of it (the cut
+/// cost, [`visibility::Hulls::uncut`], over [`CUT_DOUBT`]), a second search ranks every pose by the
+/// trimmed cost plus [`CUT_WEIGHT`] times the cut cost, and adds the protocol grid's rotations
+/// with their best shifts ([`SECOND_SEARCH_SHIFTS`]) and the best one's slides.
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -366,7 +411,7 @@ pub fn refine_with_plane_icp(
 /// those with its [`SLIDE_GRID`] shifts and the first start with its [`NETWORK_SHIFTS`]; the
 /// lowest trimmed alignment cost within `range_deg` (the first start, unrefined, included)
 /// and the visibility cost among the answers near it decide, and the [`POLISH_KEEP`] fit
-/// settles the winner.
+/// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -383,24 +428,85 @@ fn refine_onto(
     given: &[RigidTransform],
     range_deg: f64,
 ) -> Result<RigidTransform, PoseError> {
+    let clouds = Clouds::new(src, target)?;
+    let first = first_search(&clouds, given, range_deg)?;
+    if clouds.uncut_check(&first.answer) <= CUT_DOUBT {
+        return Ok(first.answer);
+    }
+    Ok(second_search(&clouds, &first, range_deg))
+}
+
+/// Both clouds of a refinement, indexed.
+struct Clouds<'a> {
+    src: &'a [[f32; 3]],
+    src_index: rcp_geom::KnnIndex,
+    target: &'a rcp_geom::IcpTarget<'a>,
+}
+
+impl<'a> Clouds<'a> {
+    fn new(src: &'a [[f32; 3]], target: &'a rcp_geom::IcpTarget<'a>) -> Result<Self, PoseError> {
+        if src.len() < 3 || target.points.len() < 3 {
+            return Err(PoseError::Input(format!(
+                "plane ICP refinement needs 3 points per cloud, got {} and {}",
+                src.len(),
+                target.points.len()
+            )));
+        }
+        Ok(Self {
+            src,
+            src_index: rcp_geom::KnnIndex::new(src),
+            target,
+        })
+    }
+
+    /// Both clouds' hulls along `directions`.
+    fn hulls(&self, directions: &'static [Vector3<f32>]) -> visibility::Hulls<'_> {
+        visibility::Hulls::new(
+            self.src,
+            &self.src_index,
+            self.target.points,
+            &self.target.index,
+            directions,
+        )
+    }
+
+    /// The trimmed alignment cost of `pose` (nearest [`RANKING_KEEP`] share).
+    fn cost(&self, pose: &RigidTransform) -> f32 {
+        self.target
+            .trimmed_cost(&pose.apply_all(self.src), RANKING_KEEP)
+    }
+
+    /// The cut cost of `pose` along [`visibility::cut_check_directions`], which decides whether
+    /// the second search runs.
+    fn uncut_check(&self, pose: &RigidTransform) -> f32 {
+        self.hulls(visibility::cut_check_directions()).uncut(pose)
+    }
+}
+
+/// What the first search leaves: its answer, every candidate with its cost, and the
+/// [`PROTOCOL_GRID_DEG`] starts.
+struct FirstSearch {
+    answer: RigidTransform,
+    candidates: Vec<(RigidTransform, f32)>,
+    protocol_grid: Vec<RigidTransform>,
+}
+
+/// The search of [`refine_with_plane_icp_from`] before any doubt: the given starts, their
+/// [`RESTART_ANGLES_DEG`] turns and the [`PROTOCOL_GRID_DEG`] rotations refined, then the
+/// [`SLIDE_GRID`] shifts of the best and the [`NETWORK_SHIFTS`] of the first start, ranked
+/// by the trimmed cost and settled ([`settle`]).
+fn first_search(
+    clouds: &Clouds,
+    given: &[RigidTransform],
+    range_deg: f64,
+) -> Result<FirstSearch, PoseError> {
     let Some(start) = given.first() else {
         return Err(PoseError::Input(
             "plane ICP refinement needs a start".to_string(),
         ));
     };
-    if src.len() < 3 || target.points.len() < 3 {
-        return Err(PoseError::Input(format!(
-            "plane ICP refinement needs 3 points per cloud, got {} and {}",
-            src.len(),
-            target.points.len()
-        )));
-    }
+    let (src, target) = (clouds.src, clouds.target);
     let keep = crate::net::ALIGNMENT_KEEP;
-    let directions = visibility::hull_directions();
-    let src_index = rcp_geom::KnnIndex::new(src);
-    let src_hull = visibility::Hull::new(src, &src_index, directions);
-    let tgt_hull = visibility::Hull::new(target.points, &target.index, directions);
-    let cost = |t: &RigidTransform| target.trimmed_cost(&t.apply_all(src), RANKING_KEEP);
     let centroid = mean_point(src);
     // the source turned about its centroid, then moved by the start
     let turned = |g: &RigidTransform, turn: UnitQuaternion<f64>| {
@@ -410,14 +516,16 @@ fn refine_onto(
     // the protocol's range of rotations, whatever the network's pose, with the centroids put
     // together
     let target_centroid = mean_point(target.points);
+    let mut protocol_grid = Vec::new();
     for a in PROTOCOL_GRID_DEG {
         for b in PROTOCOL_GRID_DEG {
             for c in PROTOCOL_GRID_DEG {
                 let r = rxyz_deg(a, b, c);
-                starts.push(RigidTransform::new(r, target_centroid - r * centroid));
+                protocol_grid.push(RigidTransform::new(r, target_centroid - r * centroid));
             }
         }
     }
+    starts.extend(&protocol_grid);
     for g in given {
         for angle in RESTART_ANGLES_DEG {
             for axis in [Vector3::x(), Vector3::y(), Vector3::z()] {
@@ -430,9 +538,9 @@ fn refine_onto(
     }
     let refine = |s: &RigidTransform| {
         let r = rcp_geom::trimmed_icp(src, target, *s, PLANE_ICP_ITERATIONS, keep);
-        (r, cost(&r))
+        (r, clouds.cost(&r))
     };
-    let mut candidates = vec![(*start, cost(start))];
+    let mut candidates = vec![(*start, clouds.cost(start))];
     candidates.par_extend(starts.par_iter().map(refine));
     let best = lowest_cost_in_range(&candidates, range_deg).expect("the start is a candidate");
     let mut slides = rcp_geom::best_shifts(src, target, &candidates[best].0, &SLIDE_GRID, keep);
@@ -444,30 +552,95 @@ fn refine_onto(
         keep,
     ));
     candidates.par_extend(slides.par_iter().map(refine));
-    let best = lowest_cost_in_range(&candidates, range_deg).expect("the start is a candidate");
-    // among the poses turned little from the best, the visibility cost also counts
+    let answer = settle(clouds, &candidates, range_deg);
+    Ok(FirstSearch {
+        answer,
+        candidates,
+        protocol_grid,
+    })
+}
+
+/// The search that follows a doubted answer ([`CUT_DOUBT`]): every candidate of the first
+/// search and its answer ranked again by the trimmed cost plus [`CUT_WEIGHT`] times the cut
+/// cost; each [`PROTOCOL_GRID_DEG`] start and its best [`SECOND_SEARCH_SHIFTS`] refined by a
+/// [`SECOND_SEARCH_KEEP`] fit; the best of all with its best [`SLIDE_GRID`] shifts (from a
+/// shortlist of [`SECOND_SEARCH_SLIDE_SHORTLIST`]); settled ([`settle`]).
+fn second_search(clouds: &Clouds, first: &FirstSearch, range_deg: f64) -> RigidTransform {
+    let (src, target) = (clouds.src, clouds.target);
+    let cut_hulls = clouds.hulls(visibility::cut_directions());
+    let cost = |t: &RigidTransform| clouds.cost(t) + CUT_WEIGHT * cut_hulls.uncut(t);
+    let refine = |s: &RigidTransform| {
+        let r = rcp_geom::trimmed_icp(src, target, *s, PLANE_ICP_ITERATIONS, SECOND_SEARCH_KEEP);
+        (r, cost(&r))
+    };
+    // the `count` shifts of `pose` by `grid` that place the source best: first by the trimmed
+    // cost of a subsample (the grid's shortlist), then by the full cost
+    let shifts = |pose: &RigidTransform, grid: &rcp_geom::ShiftGrid, count: usize| {
+        let mut shortlist: Vec<(RigidTransform, f32)> =
+            rcp_geom::best_shifts(src, target, pose, grid, RANKING_KEEP)
+                .into_iter()
+                .map(|t| (t, cost(&t)))
+                .collect();
+        shortlist.sort_by(|a, b| a.1.total_cmp(&b.1));
+        shortlist.truncate(count);
+        shortlist.into_iter().map(|(t, _)| t)
+    };
+    let mut candidates: Vec<(RigidTransform, f32)> = first
+        .candidates
+        .par_iter()
+        .map(|(t, _)| *t)
+        .chain(rayon::iter::once(first.answer))
+        .map(|t| (t, cost(&t)))
+        .collect();
+    let grid_starts: Vec<RigidTransform> = first
+        .protocol_grid
+        .par_iter()
+        .flat_map_iter(|s| {
+            shifts(s, &SECOND_SEARCH_SHIFTS, SECOND_SEARCH_REFINED_SHIFTS)
+                .chain(std::iter::once(*s))
+        })
+        .collect();
+    candidates.par_extend(grid_starts.par_iter().map(refine));
+    let best = lowest_cost_in_range(&candidates, range_deg).expect("the answer is a candidate");
+    let slide_shortlist = rcp_geom::ShiftGrid {
+        starts: SECOND_SEARCH_SLIDE_SHORTLIST,
+        ..SLIDE_GRID
+    };
+    let slides: Vec<RigidTransform> =
+        shifts(&candidates[best].0, &slide_shortlist, SLIDE_GRID.starts).collect();
+    candidates.par_extend(slides.par_iter().map(refine));
+    settle(clouds, &candidates, range_deg)
+}
+
+/// The answer among `candidates` (pose, cost): the lowest cost within `range_deg`
+/// ([`lowest_cost_in_range`]); among the candidates turned at most [`VISIBILITY_TURN_DEG`]
+/// from it, the lowest cost plus [`VISIBILITY_WEIGHT`] times the visibility cost; settled by a
+/// trimmed ICP over the nearest [`POLISH_KEEP`] share, unless that carries it out of the range.
+fn settle(clouds: &Clouds, candidates: &[(RigidTransform, f32)], range_deg: f64) -> RigidTransform {
+    let hulls = clouds.hulls(visibility::hull_directions());
+    let best = lowest_cost_in_range(candidates, range_deg).expect("the start is a candidate");
     let chosen = candidates[best].0;
     let near: Vec<(RigidTransform, f32)> = candidates
         .par_iter()
         .filter(|(t, _)| t.rotation.angle_to(&chosen.rotation) <= VISIBILITY_TURN_DEG.to_radians())
-        .map(|(t, c)| {
-            let unexplained = visibility::unexplained(src, &src_hull, target.points, &tgt_hull, t);
-            (*t, c + VISIBILITY_WEIGHT * unexplained)
-        })
+        .map(|(t, c)| (*t, c + VISIBILITY_WEIGHT * hulls.unexplained(t)))
         .collect();
     let best = near
         .iter()
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .expect("the best is near itself");
-    let polished = rcp_geom::trimmed_icp(src, target, best.0, PLANE_ICP_ITERATIONS, POLISH_KEEP);
-    // the polish settles the answer; it may not carry it out of the rotation range
-    Ok(
-        if within_range(&best.0, range_deg) && !within_range(&polished, range_deg) {
-            best.0
-        } else {
-            polished
-        },
-    )
+    let polished = rcp_geom::trimmed_icp(
+        clouds.src,
+        clouds.target,
+        best.0,
+        PLANE_ICP_ITERATIONS,
+        POLISH_KEEP,
+    );
+    if within_range(&best.0, range_deg) && !within_range(&polished, range_deg) {
+        best.0
+    } else {
+        polished
+    }
 }
 
 impl RcpPoseEstimator {
@@ -681,5 +854,23 @@ mod tests {
             est.pose(&p.src, &p.tgt, 1).unwrap().translation,
             running.translation
         );
+    }
+
+    /// Training pair 706 from the identity: the first search settles 0.32 along the shape,
+    /// and its answer leaves points that the target lacks on two sides of it; the second
+    /// search, ranking by the cut cost too, finds the true pose.
+    #[test]
+    fn an_answer_that_breaks_the_one_cut_is_searched_again() {
+        let p = generate_pose_pair(ShapeSplit::Train, 706);
+        let truth = crate::train::transform_of(&p).unwrap();
+        let target = rcp_geom::IcpTarget::new(&p.tgt, true);
+        let clouds = Clouds::new(&p.src, &target).unwrap();
+        let range = default_rotation_range_deg();
+        let first = first_search(&clouds, &[RigidTransform::identity()], range).unwrap();
+        let slid = truth.inverse().compose(&first.answer).translation.norm();
+        assert!(slid > 0.1, "the case needs the second search: {slid} off");
+        let doubt = clouds.uncut_check(&first.answer);
+        assert!(doubt > CUT_DOUBT, "{doubt}");
+        assert_lands_on(&truth, &second_search(&clouds, &first, range), 1.0);
     }
 }

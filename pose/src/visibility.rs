@@ -35,13 +35,42 @@ pub struct Hull<'a> {
 /// [`HULL_DIRECTIONS`] directions spread evenly over the sphere (a Fibonacci lattice), built
 /// once: every refinement probes its hulls along the same directions.
 pub fn hull_directions() -> &'static [Vector3<f32>] {
-    static DIRECTIONS: LazyLock<Vec<Vector3<f32>>> = LazyLock::new(|| {
-        rcp_geom::fibonacci_sphere(HULL_DIRECTIONS)
-            .into_iter()
-            .map(Vector3::from)
-            .collect()
-    });
+    static DIRECTIONS: LazyLock<Vec<Vector3<f32>>> =
+        LazyLock::new(|| sphere_directions(HULL_DIRECTIONS));
     &DIRECTIONS
+}
+
+/// Directions that the second search's [`Hulls::uncut`] tries as the normal of the other crop's cut.
+/// A cut tilted by the spacing of the directions (about 9 degrees here) misplaces the points
+/// far along it, which adds a few thousandths to every pose alike: enough to rank poses by.
+pub const CUT_DIRECTIONS: usize = 512;
+
+/// Directions of the one [`Hulls::uncut`] that decides whether the first search's answer is doubted
+/// ([`crate::estimator::CUT_DOUBT`]): about 4.5 degrees apart. Session 12, 20 training pairs
+/// (seeds 600-619) answered right from the identity: 512 directions gave up to 0.0091 (7 over
+/// the doubt), 1024 up to 0.0014 and 4096 0 on every pair.
+pub const CUT_CHECK_DIRECTIONS: usize = 2048;
+
+/// [`CUT_DIRECTIONS`] directions spread evenly over the sphere, built once.
+pub fn cut_directions() -> &'static [Vector3<f32>] {
+    static DIRECTIONS: LazyLock<Vec<Vector3<f32>>> =
+        LazyLock::new(|| sphere_directions(CUT_DIRECTIONS));
+    &DIRECTIONS
+}
+
+/// [`CUT_CHECK_DIRECTIONS`] directions spread evenly over the sphere, built once.
+pub fn cut_check_directions() -> &'static [Vector3<f32>] {
+    static DIRECTIONS: LazyLock<Vec<Vector3<f32>>> =
+        LazyLock::new(|| sphere_directions(CUT_CHECK_DIRECTIONS));
+    &DIRECTIONS
+}
+
+/// `n` directions spread evenly over the sphere (a Fibonacci lattice).
+fn sphere_directions(n: usize) -> Vec<Vector3<f32>> {
+    rcp_geom::fibonacci_sphere(n)
+        .into_iter()
+        .map(Vector3::from)
+        .collect()
 }
 
 impl<'a> Hull<'a> {
@@ -74,29 +103,95 @@ impl<'a> Hull<'a> {
 
     /// Share of `points` that lie [`HULL_MARGIN`] inside the hull and farther than
     /// [`UNEXPLAINED_DISTANCE`] from every point of the hull's cloud.
-    pub fn unexplained_share(&self, points: impl ExactSizeIterator<Item = [f32; 3]>) -> f32 {
+    pub fn unexplained_share(&self, points: &[[f32; 3]]) -> f32 {
         let n = points.len().max(1);
         let far = UNEXPLAINED_DISTANCE * UNEXPLAINED_DISTANCE;
         let bad = points
-            .filter(|p| self.depth(*p) > HULL_MARGIN && self.index.nearest(*p).1 > far)
+            .iter()
+            .filter(|p| self.depth(**p) > HULL_MARGIN && self.index.nearest(**p).1 > far)
             .count();
         bad as f32 / n as f32
     }
+
+    /// Share of `points` that lie farther than [`UNEXPLAINED_DISTANCE`] from every point of the
+    /// hull's cloud and not beyond one support plane of the hull (by more than `-CUT_MARGIN`),
+    /// the plane chosen to leave the fewest such points: at the true pose the points of one
+    /// crop that the other lacks all lie beyond the other's single cut.
+    pub fn uncut_share(&self, points: &[[f32; 3]]) -> f32 {
+        let n = points.len().max(1);
+        let far = UNEXPLAINED_DISTANCE * UNEXPLAINED_DISTANCE;
+        let unmatched: Vec<&[f32; 3]> = points
+            .iter()
+            .filter(|p| self.index.nearest(**p).1 > far)
+            .collect();
+        if unmatched.is_empty() {
+            return 0.0;
+        }
+        let beyond = self
+            .directions
+            .iter()
+            .zip(&self.support)
+            .map(|(d, h)| {
+                unmatched
+                    .iter()
+                    .filter(|p| d.x * p[0] + d.y * p[1] + d.z * p[2] > h - CUT_MARGIN)
+                    .count()
+            })
+            .max()
+            .unwrap_or(0);
+        (unmatched.len() - beyond) as f32 / n as f32
+    }
 }
 
-/// The visibility cost of `pose` (source onto target): the share of moved-source points
-/// unexplained by the target's hull plus the share of target points unexplained by the moved
-/// source's hull (measured in the source's frame).
-pub fn unexplained(
-    src: &[[f32; 3]],
-    src_hull: &Hull,
-    tgt: &[[f32; 3]],
-    tgt_hull: &Hull,
-    pose: &RigidTransform,
-) -> f32 {
-    let back = pose.inverse();
-    tgt_hull.unexplained_share(src.iter().map(|p| pose.apply(*p)))
-        + src_hull.unexplained_share(tgt.iter().map(|q| back.apply(*q)))
+/// How far inside a cloud's support plane a point of the other crop may lie and still count as
+/// cut off by it.
+pub const CUT_MARGIN: f32 = 0.05;
+
+/// Both clouds of a pair with their hulls along the same directions, for the costs that judge
+/// a pose by each cloud against the other.
+pub struct Hulls<'a> {
+    src: &'a [[f32; 3]],
+    src_hull: Hull<'a>,
+    tgt: &'a [[f32; 3]],
+    tgt_hull: Hull<'a>,
+}
+
+impl<'a> Hulls<'a> {
+    /// The hulls of `src` and `tgt` (indexed by `src_index`, `tgt_index`) along `directions`.
+    pub fn new(
+        src: &'a [[f32; 3]],
+        src_index: &'a KnnIndex,
+        tgt: &'a [[f32; 3]],
+        tgt_index: &'a KnnIndex,
+        directions: &'a [Vector3<f32>],
+    ) -> Self {
+        Self {
+            src,
+            src_hull: Hull::new(src, src_index, directions),
+            tgt,
+            tgt_hull: Hull::new(tgt, tgt_index, directions),
+        }
+    }
+
+    /// The visibility cost of `pose` (source onto target): the share of moved-source points
+    /// unexplained by the target's hull plus the share of target points unexplained by the
+    /// moved source's hull.
+    pub fn unexplained(&self, pose: &RigidTransform) -> f32 {
+        self.both_ways(pose, Hull::unexplained_share)
+    }
+
+    /// The cut cost of `pose`: [`Hull::uncut_share`] of the moved source against the target's
+    /// hull plus that of the target against the moved source's hull.
+    pub fn uncut(&self, pose: &RigidTransform) -> f32 {
+        self.both_ways(pose, Hull::uncut_share)
+    }
+
+    /// `share` of the moved source against the target's hull plus `share` of the target, moved
+    /// back into the source's frame, against the source's hull.
+    fn both_ways(&self, pose: &RigidTransform, share: fn(&Hull<'a>, &[[f32; 3]]) -> f32) -> f32 {
+        share(&self.tgt_hull, &pose.apply_all(self.src))
+            + share(&self.src_hull, &pose.inverse().apply_all(self.tgt))
+    }
 }
 
 #[cfg(test)]
@@ -147,13 +242,45 @@ mod tests {
             .filter(|p| p[0] - 0.5 * p[1] >= 1.0)
             .collect();
         let (si, ti) = (KnnIndex::new(&src), KnnIndex::new(&tgt));
-        let dirs = hull_directions();
-        let (sh, th) = (Hull::new(&src, &si, dirs), Hull::new(&tgt, &ti, dirs));
+        let hulls = Hulls::new(&src, &si, &tgt, &ti, hull_directions());
         let truth = RigidTransform::identity();
-        let at_truth = unexplained(&src, &sh, &tgt, &th, &truth);
+        let at_truth = hulls.unexplained(&truth);
         assert!(at_truth < 0.005, "{at_truth}");
         let slid = RigidTransform::new(UnitQuaternion::identity(), Vector3::new(1.2, 0.0, 0.0));
-        let at_slid = unexplained(&src, &sh, &tgt, &th, &slid);
+        let at_slid = hulls.unexplained(&slid);
         assert!(at_slid > 0.03, "{at_slid}");
+    }
+
+    /// At the true pose the points of each crop that the other lacks lie beyond the other's
+    /// single cut, and nothing is uncut; a target that lacks both ends of the source (no
+    /// crop by one plane does that) leaves the smaller end uncut.
+    #[test]
+    fn points_missing_on_both_sides_of_the_other_crop_are_uncut() {
+        let shape = box_surface([3.0, 0.6, 0.6], 40);
+        let dirs = hull_directions();
+        let crop = |keep: &dyn Fn(&[f32; 3]) -> bool| -> Vec<[f32; 3]> {
+            shape.iter().copied().filter(|p| keep(p)).collect()
+        };
+        let src = crop(&|p| p[0] <= 2.0);
+        let tgt = crop(&|p| p[0] - 0.5 * p[1] >= 1.0);
+        let (si, ti) = (KnnIndex::new(&src), KnnIndex::new(&tgt));
+        let truth = RigidTransform::identity();
+        let at_truth = Hulls::new(&src, &si, &tgt, &ti, dirs).uncut(&truth);
+        assert!(at_truth < 0.002, "{at_truth}");
+
+        let long = crop(&|p| p[0] <= 2.7);
+        let middle = crop(&|p| (1.0..=2.0).contains(&p[0]));
+        let (li, mi) = (KnnIndex::new(&long), KnnIndex::new(&middle));
+        let both_sides = Hulls::new(&long, &li, &middle, &mi, dirs).uncut(&truth);
+        // the end beyond x = 2 (0.7 long) is the smaller of the two the middle lacks
+        let smaller_end = long
+            .iter()
+            .filter(|p| p[0] > 2.0 + UNEXPLAINED_DISTANCE)
+            .count();
+        let expected = smaller_end as f32 / long.len() as f32;
+        assert!(
+            (both_sides - expected).abs() < 0.25 * expected,
+            "{both_sides} against {expected}"
+        );
     }
 }
