@@ -278,9 +278,9 @@ pub const RANKING_KEEP: f64 = 0.5;
 /// one plane past the other; a pose slid along a repeating shape or turned onto a near
 /// symmetry leaves them on two sides. Session 12, three selection splits (seeds 5000000,
 /// 7000000 and 9000000, 180 pairs, the first search alone, 1024 directions): the true pose,
-/// refined, scored at most 0.0014 and the failures of the first search 0.0021 to 0.21. The
-/// answer is measured along [`visibility::CUT_CHECK_DIRECTIONS`] (`pose_diagnose` prints
-/// both poses' costs).
+/// refined, scored 0 on 168 pairs and at most 0.0021; the 9 answers slid or turned off scored
+/// 0.0021 to 0.21. The answer is measured along [`visibility::CUT_CHECK_DIRECTIONS`], which
+/// tilts the planes less (`pose_diagnose` prints both poses' costs).
 pub const CUT_DOUBT: f32 = 0.0015;
 
 /// Weight of the cut cost added to the trimmed alignment cost ([`RANKING_KEEP`]) when the second
