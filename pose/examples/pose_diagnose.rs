@@ -1,7 +1,7 @@
 //! Do the served pose's failures come from the search (the true pose aligns better) or from
 //! the cost (a wrong pose aligns as well)? Also the cut cost of the served and the true pose
-//! (`rcp_pose::visibility::Hulls::uncut` along the directions of the estimator's doubt check): at the
-//! true pose the points of one crop that the other lacks lie beyond one plane.
+//! (`rcp_pose::visibility::Hulls::uncut` along the directions of the estimator's doubt
+//! check): at the true pose the points of one crop that the other lacks lie beyond one plane.
 //! cargo run --release -p rcp-pose --example pose_diagnose -- COUNT SEED
 use rcp_geom::{IcpTarget, KnnIndex, RigidTransform, trimmed_icp, trimmed_mean};
 use rcp_pose::estimator::{CUT_DOUBT, RcpPoseEstimator};
@@ -49,8 +49,7 @@ fn main() -> anyhow::Result<()> {
             &target.index,
             cut_check_directions(),
         );
-        let cut = |t: &RigidTransform| hulls.uncut(t);
-        let (u_served, u_truth) = (cut(&served), cut(&at_truth));
+        let (u_served, u_truth) = (hulls.uncut(&served), hulls.uncut(&at_truth));
         doubted_truths += usize::from(u_truth > CUT_DOUBT);
         let flag = if e.error_r_deg > 5.0 {
             fails += 1;

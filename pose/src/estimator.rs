@@ -244,8 +244,8 @@ pub const NETWORK_SHIFTS: rcp_geom::ShiftGrid = SLIDE_GRID;
 /// search instead gave 0.46 / 0.0025, 0.41 / 0.0169, 3.35 / 0.0324 (other basins).
 pub const POLISH_KEEP: f64 = 0.6;
 
-/// Weight of the visibility cost ([`visibility::Hulls::unexplained`], a share of points) added to the
-/// trimmed alignment cost (a mean distance) when [`refine_with_plane_icp_from`] ranks the
+/// Weight of the visibility cost ([`visibility::Hulls::unexplained`], a share of points) added
+/// to the trimmed alignment cost (a mean distance) when [`refine_with_plane_icp_from`] ranks the
 /// candidates turned at most [`VISIBILITY_TURN_DEG`] from its best: the step of a repeating
 /// shape that the trimmed cost cannot choose leaves points of one crop inside the other's hull
 /// unmatched. Measured on three selection splits (seeds 3000000 and 5000000, 30 pairs each,
@@ -272,8 +272,8 @@ pub const VISIBILITY_WEIGHT: f32 = 1.0;
 /// 2.47 / 0.0425 (bookshelves turned 56 and 64 deg came back to 4 and 24).
 pub const RANKING_KEEP: f64 = 0.5;
 
-/// The cut cost ([`visibility::Hulls::uncut`], a share of points) above which the answer of the first
-/// search is doubted and [`refine_with_plane_icp_from`] searches again. Each crop of the
+/// The cut cost ([`visibility::Hulls::uncut`], a share of points) above which the answer of the
+/// first search is doubted and [`refine_with_plane_icp_from`] searches again. Each crop of the
 /// protocol is cut by one plane, so at the true pose the points one cloud lacks lie beyond
 /// one plane past the other; a pose slid along a repeating shape or turned onto a near
 /// symmetry leaves them on two sides. Session 12, three selection splits (seeds 5000000,
@@ -394,9 +394,9 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// [`VISIBILITY_WEIGHT`] times the visibility cost wins, and a last trimmed ICP over the
 /// nearest [`POLISH_KEEP`] share settles it (unless that carries it out of the range). When
 /// that answer leaves points of one crop that the other lacks on two sides of it (the cut
-/// cost, [`visibility::Hulls::uncut`], over [`CUT_DOUBT`]), a second search ranks every pose by the
-/// trimmed cost plus [`CUT_WEIGHT`] times the cut cost, and adds the protocol grid's rotations
-/// with their best shifts ([`SECOND_SEARCH_SHIFTS`]) and the best one's slides.
+/// cost, [`visibility::Hulls::uncut`], over [`CUT_DOUBT`]), a second search ranks every pose
+/// by the trimmed cost plus [`CUT_WEIGHT`] times the cut cost, and adds the protocol grid's
+/// rotations with their best shifts ([`SECOND_SEARCH_SHIFTS`]) and the best one's slides.
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -429,11 +429,12 @@ fn refine_onto(
     range_deg: f64,
 ) -> Result<RigidTransform, PoseError> {
     let clouds = Clouds::new(src, target)?;
-    let first = first_search(&clouds, given, range_deg)?;
+    let hulls = clouds.hulls(visibility::hull_directions());
+    let first = first_search(&clouds, &hulls, given, range_deg)?;
     if clouds.uncut_check(&first.answer) <= CUT_DOUBT {
         return Ok(first.answer);
     }
-    Ok(second_search(&clouds, &first, range_deg))
+    Ok(second_search(&clouds, &hulls, &first, range_deg))
 }
 
 /// Both clouds of a refinement, indexed.
@@ -497,6 +498,7 @@ struct FirstSearch {
 /// by the trimmed cost and settled ([`settle`]).
 fn first_search(
     clouds: &Clouds,
+    hulls: &visibility::Hulls,
     given: &[RigidTransform],
     range_deg: f64,
 ) -> Result<FirstSearch, PoseError> {
@@ -552,7 +554,7 @@ fn first_search(
         keep,
     ));
     candidates.par_extend(slides.par_iter().map(refine));
-    let answer = settle(clouds, &candidates, range_deg);
+    let answer = settle(clouds, hulls, &candidates, range_deg);
     Ok(FirstSearch {
         answer,
         candidates,
@@ -565,7 +567,12 @@ fn first_search(
 /// cost; each [`PROTOCOL_GRID_DEG`] start and its best [`SECOND_SEARCH_SHIFTS`] refined by a
 /// [`SECOND_SEARCH_KEEP`] fit; the best of all with its best [`SLIDE_GRID`] shifts (from a
 /// shortlist of [`SECOND_SEARCH_SLIDE_SHORTLIST`]); settled ([`settle`]).
-fn second_search(clouds: &Clouds, first: &FirstSearch, range_deg: f64) -> RigidTransform {
+fn second_search(
+    clouds: &Clouds,
+    hulls: &visibility::Hulls,
+    first: &FirstSearch,
+    range_deg: f64,
+) -> RigidTransform {
     let (src, target) = (clouds.src, clouds.target);
     let cut_hulls = clouds.hulls(visibility::cut_directions());
     let cost = |t: &RigidTransform| clouds.cost(t) + CUT_WEIGHT * cut_hulls.uncut(t);
@@ -609,15 +616,20 @@ fn second_search(clouds: &Clouds, first: &FirstSearch, range_deg: f64) -> RigidT
     let slides: Vec<RigidTransform> =
         shifts(&candidates[best].0, &slide_shortlist, SLIDE_GRID.starts).collect();
     candidates.par_extend(slides.par_iter().map(refine));
-    settle(clouds, &candidates, range_deg)
+    settle(clouds, hulls, &candidates, range_deg)
 }
 
 /// The answer among `candidates` (pose, cost): the lowest cost within `range_deg`
 /// ([`lowest_cost_in_range`]); among the candidates turned at most [`VISIBILITY_TURN_DEG`]
-/// from it, the lowest cost plus [`VISIBILITY_WEIGHT`] times the visibility cost; settled by a
-/// trimmed ICP over the nearest [`POLISH_KEEP`] share, unless that carries it out of the range.
-fn settle(clouds: &Clouds, candidates: &[(RigidTransform, f32)], range_deg: f64) -> RigidTransform {
-    let hulls = clouds.hulls(visibility::hull_directions());
+/// from it, the lowest cost plus [`VISIBILITY_WEIGHT`] times the visibility cost (`hulls`,
+/// along [`visibility::hull_directions`]); settled by a trimmed ICP over the nearest
+/// [`POLISH_KEEP`] share, unless that carries it out of the range.
+fn settle(
+    clouds: &Clouds,
+    hulls: &visibility::Hulls,
+    candidates: &[(RigidTransform, f32)],
+    range_deg: f64,
+) -> RigidTransform {
     let best = lowest_cost_in_range(candidates, range_deg).expect("the start is a candidate");
     let chosen = candidates[best].0;
     let near: Vec<(RigidTransform, f32)> = candidates
@@ -866,11 +878,14 @@ mod tests {
         let target = rcp_geom::IcpTarget::new(&p.tgt, true);
         let clouds = Clouds::new(&p.src, &target).unwrap();
         let range = default_rotation_range_deg();
-        let first = first_search(&clouds, &[RigidTransform::identity()], range).unwrap();
+        let hulls = clouds.hulls(visibility::hull_directions());
+        let identity = [RigidTransform::identity()];
+        let first = first_search(&clouds, &hulls, &identity, range).unwrap();
         let slid = truth.inverse().compose(&first.answer).translation.norm();
         assert!(slid > 0.1, "the case needs the second search: {slid} off");
         let doubt = clouds.uncut_check(&first.answer);
         assert!(doubt > CUT_DOUBT, "{doubt}");
-        assert_lands_on(&truth, &second_search(&clouds, &first, range), 1.0);
+        let second = second_search(&clouds, &hulls, &first, range);
+        assert_lands_on(&truth, &second, 1.0);
     }
 }

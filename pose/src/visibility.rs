@@ -40,8 +40,8 @@ pub fn hull_directions() -> &'static [Vector3<f32>] {
     &DIRECTIONS
 }
 
-/// Directions that the second search's [`Hulls::uncut`] tries as the normal of the other crop's cut.
-/// A cut tilted by the spacing of the directions (about 9 degrees here) misplaces the points
+/// Directions that the second search's [`Hulls::uncut`] tries as the normal of the other
+/// crop's cut. A cut tilted by the spacing of the directions (about 9 degrees here) misplaces the points
 /// far along it, which adds a few thousandths to every pose alike: enough to rank poses by.
 pub const CUT_DIRECTIONS: usize = 512;
 
