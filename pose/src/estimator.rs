@@ -1,5 +1,6 @@
 //! In-process inference for the daemon: load weights once, estimate rigid poses.
 
+use crate::frame::InputFrame;
 use crate::net::{PoseConfig, RcpPoseNet};
 use crate::visibility;
 use crate::weights::{PoseError, read_file, read_pose_weights};
@@ -98,8 +99,21 @@ impl RcpPoseEstimator {
     }
 
     /// The motion mapping `src` onto `tgt` after `iterations` iterations (0 = initial pose).
-    /// Clouds need 64..=32768 finite points; iterations at most 32.
+    /// Clouds need 64..=32768 finite points; iterations at most 32. Clouds unlike the trained
+    /// ones (far from the origin, or another size) are estimated in their [`InputFrame`].
     pub fn pose(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+    ) -> Result<RigidTransform, PoseError> {
+        let frame = InputFrame::for_source(src);
+        let (s, t) = frame.clouds_in(src, tgt);
+        Ok(frame.pose_out(&self.pose_in_frame(&s, &t, iterations)?))
+    }
+
+    /// [`Self::pose`] of clouds already in their frame.
+    fn pose_in_frame(
         &self,
         src: &[[f32; 3]],
         tgt: &[[f32; 3]],
@@ -126,14 +140,17 @@ impl RcpPoseEstimator {
         iterations: usize,
         truth: &RigidTransform,
     ) -> Result<Vec<RigidTransform>, PoseError> {
+        let frame = InputFrame::for_source(src);
+        let (src, tgt) = frame.clouds_in(src, tgt);
+        let truth = frame.pose_in(truth);
         let labels = |points: &[[f32; 3]]| {
-            crate::overlap::overlap_labels(points, truth, tgt, crate::overlap::OVERLAP_RADIUS)
+            crate::overlap::overlap_labels(points, &truth, &tgt, crate::overlap::OVERLAP_RADIUS)
         };
         let out = self
             .net
-            .forward_with_confidences(src, tgt, iterations, self.mode, &labels)
+            .forward_with_confidences(&src, &tgt, iterations, self.mode, &labels)
             .map_err(|e| PoseError::Input(e.to_string()))?;
-        rigid_poses(&out)
+        rigid_poses(&out, &frame)
     }
 
     /// Poses after every iteration 0..=iterations (for ablation tables).
@@ -143,35 +160,44 @@ impl RcpPoseEstimator {
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<Vec<RigidTransform>, PoseError> {
+        let frame = InputFrame::for_source(src);
+        let (src, tgt) = frame.clouds_in(src, tgt);
         let out = self
             .net
-            .forward(src, tgt, iterations, self.mode)
+            .forward(&src, &tgt, iterations, self.mode)
             .map_err(|e| PoseError::Input(e.to_string()))?;
-        rigid_poses(&out)
+        rigid_poses(&out, &frame)
     }
 }
 
-/// A forward's poses (initial pose first) as plain transforms.
-fn rigid_poses(out: &crate::net::PoseOutput) -> Result<Vec<RigidTransform>, PoseError> {
+/// A forward's poses (initial pose first) in `frame`, as plain transforms of the caller's
+/// clouds.
+fn rigid_poses(
+    out: &crate::net::PoseOutput,
+    frame: &InputFrame,
+) -> Result<Vec<RigidTransform>, PoseError> {
     out.poses
         .iter()
-        .map(|p| p.to_rigid().map_err(PoseError::Candle))
+        .map(|p| Ok(frame.pose_out(&p.to_rigid().map_err(PoseError::Candle)?)))
         .collect()
 }
 
 /// Point-to-point ICP of `src` onto `tgt` (rcp-geom's, default parameters) started from
-/// `start`, e.g. the network's pose: the "network + ICP" pipeline.
+/// `start`, e.g. the network's pose: the "network + ICP" pipeline. Runs in the pair's
+/// [`InputFrame`].
 pub fn refine_with_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
     start: &RigidTransform,
 ) -> Result<RigidTransform, PoseError> {
+    let frame = InputFrame::for_source(src);
+    let (src, tgt) = frame.clouds_in(src, tgt);
     let params = rcp_geom::IcpParams {
-        initial: *start,
+        initial: frame.pose_in(start),
         ..rcp_geom::IcpParams::default()
     };
-    rcp_geom::icp(src, tgt, &params)
-        .map(|r| r.transform)
+    rcp_geom::icp(&src, &tgt, &params)
+        .map(|r| frame.pose_out(&r.transform))
         .map_err(|e| PoseError::Input(format!("ICP refinement: {e}")))
 }
 
@@ -411,14 +437,24 @@ pub fn refine_with_plane_icp(
 /// those with its [`SLIDE_GRID`] shifts and the first start with its [`NETWORK_SHIFTS`]; the
 /// lowest trimmed alignment cost within `range_deg` (the first start, unrefined, included)
 /// and the visibility cost among the answers near it decide, and the [`POLISH_KEEP`] fit
-/// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again.
+/// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again. Runs in the pair's
+/// [`InputFrame`], where its distances and shifts are the protocol's.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
     given: &[RigidTransform],
     range_deg: f64,
 ) -> Result<RigidTransform, PoseError> {
-    refine_onto(src, &rcp_geom::IcpTarget::new(tgt, true), given, range_deg)
+    let frame = InputFrame::for_source(src);
+    let (src, tgt) = frame.clouds_in(src, tgt);
+    let given: Vec<RigidTransform> = given.iter().map(|g| frame.pose_in(g)).collect();
+    let pose = refine_onto(
+        &src,
+        &rcp_geom::IcpTarget::new(&tgt, true),
+        &given,
+        range_deg,
+    )?;
+    Ok(frame.pose_out(&pose))
 }
 
 /// [`refine_with_plane_icp_from`] onto an indexed target (with normals).
@@ -671,16 +707,19 @@ impl RcpPoseEstimator {
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<RigidTransform, PoseError> {
-        let network = self.pose(src, tgt, iterations)?;
+        let frame = InputFrame::for_source(src);
+        let (src, tgt) = frame.clouds_in(src, tgt);
+        let network = self.pose_in_frame(&src, &tgt, iterations)?;
         // one index of the target serves ICP and the refinement
-        let target = rcp_geom::IcpTarget::new(tgt, true);
+        let target = rcp_geom::IcpTarget::new(&tgt, true);
         let mut starts = vec![network];
         let icp =
-            rcp_geom::icp_with_index(src, &target.index, tgt, &rcp_geom::IcpParams::default());
+            rcp_geom::icp_with_index(&src, &target.index, &tgt, &rcp_geom::IcpParams::default());
         if let Ok(r) = icp {
             starts.push(r.transform);
         }
-        refine_onto(src, &target, &starts, self.rotation_range_deg)
+        let pose = refine_onto(&src, &target, &starts, self.rotation_range_deg)?;
+        Ok(frame.pose_out(&pose))
     }
 
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_icp`].
@@ -707,6 +746,48 @@ mod tests {
             "{} deg, {} off",
             off.angle_degrees(),
             off.translation.norm()
+        );
+    }
+
+    /// Validation pair 3000000 as a client in metres might send it: ten times the size, 30 m
+    /// away. Its refinement without the frame ended 69 deg off (at ten times the size about the
+    /// origin); in the frame the served pose lands as on the simulated pair.
+    #[test]
+    fn a_pair_far_away_and_ten_times_the_size_is_registered_in_the_trained_frame() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../weights/rcp-pose.safetensors"
+        );
+        let est = RcpPoseEstimator::from_safetensors(Path::new(path)).unwrap();
+        let pair = generate_pose_pair(ShapeSplit::Validation, 3_000_000);
+        let (scale, away) = (10.0, Vector3::new(30.0, -4.0, 1.0));
+        let place = |points: &[[f32; 3]]| -> Vec<[f32; 3]> {
+            points
+                .iter()
+                .map(|p| {
+                    let q = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) * scale + away;
+                    [q.x as f32, q.y as f32, q.z as f32]
+                })
+                .collect()
+        };
+        let (src, tgt) = (place(&pair.src), place(&pair.tgt));
+        let truth = crate::train::transform_of(&pair).unwrap();
+        let r = truth.rotation;
+        let placed_truth = RigidTransform::new(r, truth.translation * scale + away - r * away);
+        let served = est.pose_refined_by_plane_icp(&src, &tgt, 7).unwrap();
+        // the translation of a motion about an origin 30 m away carries the rotation error
+        // times 30 m: compare where both send the source's centre
+        let centre = mean_point(&src);
+        let send = |t: &RigidTransform| t.rotation * centre + t.translation;
+        let off = send(&placed_truth) - send(&served);
+        let turned = placed_truth
+            .rotation
+            .angle_to(&served.rotation)
+            .to_degrees();
+        assert!(
+            turned < 2.0 && off.norm() < 0.02 * scale,
+            "{turned} deg; the source's centre {} m off",
+            off.norm()
         );
     }
 

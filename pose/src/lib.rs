@@ -7,9 +7,11 @@
 //! - [`optim`]: rcp-model's checkpointable AdamW; [`weights`]: safetensors files and checkpoints.
 //! - [`eval`]: metrics of the model and of rigid ICP from identity on pair folders or simulated
 //!   pairs; [`estimator::RcpPoseEstimator`] for the daemon.
+//! - [`frame`]: clients' clouds (any place, any size) brought into the trained frame.
 
 pub mod estimator;
 pub mod eval;
+pub mod frame;
 pub mod kabsch;
 pub mod metrics;
 pub mod net;

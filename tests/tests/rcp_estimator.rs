@@ -298,6 +298,54 @@ fn the_default_plane_refinement_beats_the_pose_network_alone() {
     );
 }
 
+/// A client's clouds in its own units and place: a validation pair ten times the size and
+/// 30 m from the origin gets the pose it gets as simulated (rcp-pose's input frame), where the
+/// refinement in the caller's coordinates ended 69 deg off.
+#[test]
+fn a_pose_request_in_metres_far_from_the_origin_is_served_in_the_trained_frame() {
+    let service = unique_service("pose-placed");
+    let _daemon = Daemon::start(&service, &["--workers", "1"]);
+    let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
+    let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, 3_000_000);
+    let m = pair.transform.expect("simulated pairs know their motion");
+    let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
+    let (scale, away) = (10.0f32, [30.0f32, -4.0, 1.0]);
+    let place = |points: &[[f32; 3]]| -> Vec<[f32; 3]> {
+        let at = |p: &[f32; 3], k: usize| p[k] * scale + away[k];
+        points
+            .iter()
+            .map(|p| [at(p, 0), at(p, 1), at(p, 2)])
+            .collect()
+    };
+    let away = rcp_geom::nalgebra::Vector3::new(30.0, -4.0, 1.0);
+    let r = truth.rotation;
+    let placed = RigidTransform::new(r, truth.translation * scale as f64 + away - r * away);
+    let src = place(&pair.src);
+    let pose = client.pose(&src, &place(&pair.tgt), 7).unwrap();
+    // the translation of a motion about an origin 30 m away carries the rotation error times
+    // 30 m: compare where both send the source's centre
+    let n = src.len() as f32;
+    let centre = src.iter().fold([0.0f32; 3], |a, p| {
+        [a[0] + p[0] / n, a[1] + p[1] / n, a[2] + p[2] / n]
+    });
+    let (got, want) = (pose.transform.apply(centre), placed.apply(centre));
+    let moved_off = got
+        .iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).powi(2))
+        .sum::<f32>()
+        .sqrt();
+    let rot = pose
+        .transform
+        .rotation
+        .angle_to(&placed.rotation)
+        .to_degrees();
+    assert!(
+        rot < 2.0 && moved_off < 0.02 * scale,
+        "served pose off by {rot} deg; the source's centre {moved_off} m off"
+    );
+}
+
 /// Degenerate clouds (every point the same, all points on one line, a flat grid) reach the
 /// networks and both refinements: each request gets a finite answer or a typed refusal, and
 /// the daemon keeps serving a normal request afterwards.
