@@ -72,6 +72,10 @@ enum Command {
         /// Directory of extra .ply/.obj meshes (training split only).
         #[arg(long)]
         meshes: Option<PathBuf>,
+        /// Points sampled on each shape before the crops (the protocol's 2048; each cloud
+        /// keeps 70 % of them). Other counts draw other samples from the same seeds.
+        #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(64..=65536))]
+        points: u32,
     },
     /// PNG of one sample: bird's-eye and front views (pc1 green, pc2 blue; pose: src green,
     /// tgt blue, src moved by the true transform red).
@@ -166,8 +170,10 @@ fn main() -> Result<()> {
             seed,
             out,
             meshes,
+            points,
         } => {
-            let cfg = config(meshes.as_deref())?;
+            let mut cfg = config(meshes.as_deref())?;
+            cfg.pose.points = points as usize;
             let split = match split {
                 Split::Train => ShapeSplit::Train,
                 Split::Val => ShapeSplit::Validation,
@@ -187,6 +193,7 @@ fn main() -> Result<()> {
                     "split": format!("{split:?}"),
                     "count": count,
                     "first_seed": seed,
+                    "points": points,
                     "meshes": meshes.as_ref().map(|p| p.display().to_string()),
                     "convention": "src.npy, tgt.npy float32 N x 3; transform.npy float64 4x4 maps src onto tgt",
                 }),
