@@ -254,6 +254,16 @@ fn pose_pairs_follow_the_protocol() {
     }
 }
 
+/// `rcp-sim pose --points`: other point counts keep the protocol's 70 % crops.
+#[test]
+fn pose_pairs_of_other_point_counts_keep_seventy_percent_of_each() {
+    let mut cfg = SimConfig::default();
+    cfg.pose.points = 8192;
+    let d = generate_pose_detail(ShapeSplit::Validation, 4, &cfg);
+    assert_eq!(d.base.len(), 8192);
+    assert_eq!((d.pair.src.len(), d.pair.tgt.len()), (5734, 5734));
+}
+
 #[test]
 fn pose_transform_maps_src_onto_tgt_not_the_reverse() {
     let d = generate_pose_detail(ShapeSplit::Train, 3, &SimConfig::default());
