@@ -35,6 +35,12 @@ enum Split {
     Val,
 }
 
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum CropKind {
+    Plane,
+    View,
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 enum What {
     Things,
@@ -76,6 +82,11 @@ enum Command {
         /// keeps 70 % of them). Other counts draw other samples from the same seeds.
         #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(64..=65536))]
         points: u32,
+        /// How each cloud is made partial: `plane` (the protocol's 70 % crop by a random
+        /// plane) or `view` (the points a depth camera sees from a random direction 3 away:
+        /// the far side and self-occlusions missing, as in a range scan).
+        #[arg(long, value_enum, default_value_t = CropKind::Plane)]
+        crop: CropKind,
     },
     /// PNG of one sample: bird's-eye and front views (pc1 green, pc2 blue; pose: src green,
     /// tgt blue, src moved by the true transform red).
@@ -171,9 +182,14 @@ fn main() -> Result<()> {
             out,
             meshes,
             points,
+            crop,
         } => {
             let mut cfg = config(meshes.as_deref())?;
             cfg.pose.points = points as usize;
+            cfg.pose.crop = match crop {
+                CropKind::Plane => rcp_sim::pose::Crop::Plane,
+                CropKind::View => rcp_sim::pose::Crop::View,
+            };
             let split = match split {
                 Split::Train => ShapeSplit::Train,
                 Split::Val => ShapeSplit::Validation,
@@ -194,6 +210,7 @@ fn main() -> Result<()> {
                     "count": count,
                     "first_seed": seed,
                     "points": points,
+                    "crop": format!("{crop:?}").to_lowercase(),
                     "meshes": meshes.as_ref().map(|p| p.display().to_string()),
                     "convention": "src.npy, tgt.npy float32 N x 3; transform.npy float64 4x4 maps src onto tgt",
                 }),
