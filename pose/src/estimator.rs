@@ -306,7 +306,11 @@ pub const RANKING_KEEP: f64 = 0.5;
 /// 7000000 and 9000000, 180 pairs, the first search alone, 1024 directions): the true pose,
 /// refined, scored 0 on 168 pairs and at most 0.0021; the 9 answers slid or turned off scored
 /// 0.0021 to 0.21. The answer is measured along [`visibility::CUT_CHECK_DIRECTIONS`], which
-/// tilts the planes less (`pose_diagnose` prints both poses' costs).
+/// tilts the planes less (`pose_diagnose` prints both poses' costs). The second search's
+/// answer is kept only when it is under the doubt itself. Session 13: every answer it changed
+/// on the selection splits (9 of 210 pairs) scored 0; on 30 pairs cut as a depth camera sees
+/// them (`rcp-sim pose --crop view`) 26 were doubted, right answers scored 0.003-0.17, and
+/// keeping the second search's answer regardless gave 4.97 deg / 0.104 against 4.55 / 0.100.
 pub const CUT_DOUBT: f32 = 0.0015;
 
 /// Weight of the cut cost added to the trimmed alignment cost ([`RANKING_KEEP`]) when the second
@@ -422,7 +426,8 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// that answer leaves points of one crop that the other lacks on two sides of it (the cut
 /// cost, [`visibility::Hulls::uncut`], over [`CUT_DOUBT`]), a second search ranks every pose
 /// by the trimmed cost plus [`CUT_WEIGHT`] times the cut cost, and adds the protocol grid's
-/// rotations with their best shifts ([`SECOND_SEARCH_SHIFTS`]) and the best one's slides.
+/// rotations with their best shifts ([`SECOND_SEARCH_SHIFTS`]) and the best one's slides;
+/// its answer replaces the first only if it keeps the one cut (under [`CUT_DOUBT`]).
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -437,7 +442,8 @@ pub fn refine_with_plane_icp(
 /// those with its [`SLIDE_GRID`] shifts and the first start with its [`NETWORK_SHIFTS`]; the
 /// lowest trimmed alignment cost within `range_deg` (the first start, unrefined, included)
 /// and the visibility cost among the answers near it decide, and the [`POLISH_KEEP`] fit
-/// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again. Runs in the pair's
+/// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again, and replaced when
+/// that search finds an answer under the doubt. Runs in the pair's
 /// [`InputFrame`], where its distances and shifts are the protocol's.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
@@ -470,7 +476,15 @@ fn refine_onto(
     if clouds.uncut_check(&first.answer) <= CUT_DOUBT {
         return Ok(first.answer);
     }
-    Ok(second_search(&clouds, &hulls, &first, range_deg))
+    // Clouds not cut by one plane each (a range sensor's views) leave even the true pose over
+    // the doubt, and the cut cost then misleads: only an answer that keeps the one cut
+    // replaces the first search's.
+    let second = second_search(&clouds, &hulls, &first, range_deg);
+    Ok(if clouds.uncut_check(&second) <= CUT_DOUBT {
+        second
+    } else {
+        first.answer
+    })
 }
 
 /// Both clouds of a refinement, indexed.
@@ -947,6 +961,38 @@ mod tests {
             est.pose(&p.src, &p.tgt, 1).unwrap().translation,
             running.translation
         );
+    }
+
+    /// Validation pair 3000021 cut as a depth camera sees it (`rcp-sim pose --crop view`):
+    /// even the right answer leaves the points one view lacks around its outline, not beyond
+    /// one plane, so it is doubted; the second search's answer, 19 deg off and still doubted,
+    /// must not replace it.
+    #[test]
+    fn a_second_answer_that_breaks_the_cut_too_does_not_replace_the_first() {
+        let cfg = rcp_sim::SimConfig {
+            pose: rcp_sim::PoseConfig {
+                crop: rcp_sim::pose::Crop::View,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let pair = rcp_sim::generate_pose_detail(ShapeSplit::Validation, 3_000_021, &cfg).pair;
+        let truth = crate::train::transform_of(&pair).unwrap();
+        let icp = rcp_geom::icp(&pair.src, &pair.tgt, &rcp_geom::IcpParams::default())
+            .unwrap()
+            .transform;
+        let target = rcp_geom::IcpTarget::new(&pair.tgt, true);
+        let clouds = Clouds::new(&pair.src, &target).unwrap();
+        let hulls = clouds.hulls(visibility::hull_directions());
+        let range = default_rotation_range_deg();
+        let first = first_search(&clouds, &hulls, &[icp], range).unwrap();
+        assert!(clouds.uncut_check(&first.answer) > CUT_DOUBT);
+        let second = second_search(&clouds, &hulls, &first, range);
+        assert!(clouds.uncut_check(&second) > CUT_DOUBT);
+        assert!(truth.inverse().compose(&second).angle_degrees() > 10.0);
+        let served = refine_with_plane_icp(&pair.src, &pair.tgt, &icp, range).unwrap();
+        assert_eq!(served, first.answer);
+        assert!(truth.inverse().compose(&served).angle_degrees() < 2.0);
     }
 
     /// Training pair 706 from the identity: the first search settles 0.32 along the shape,
