@@ -153,7 +153,8 @@ impl RcpPoseEstimator {
         rigid_poses(&out, &frame)
     }
 
-    /// Poses after every iteration 0..=iterations (for ablation tables).
+    /// Poses after every iteration 0..=iterations (for ablation tables), in the pair's
+    /// [`InputFrame`] as [`Self::pose`].
     pub fn poses(
         &self,
         src: &[[f32; 3]],
@@ -192,12 +193,21 @@ pub fn refine_with_icp(
 ) -> Result<RigidTransform, PoseError> {
     let frame = InputFrame::for_source(src);
     let (src, tgt) = frame.clouds_in(src, tgt);
+    Ok(frame.pose_out(&icp_from(&src, &tgt, frame.pose_in(start))?))
+}
+
+/// [`refine_with_icp`] of clouds already in their frame.
+fn icp_from(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    start: RigidTransform,
+) -> Result<RigidTransform, PoseError> {
     let params = rcp_geom::IcpParams {
-        initial: frame.pose_in(start),
+        initial: start,
         ..rcp_geom::IcpParams::default()
     };
-    rcp_geom::icp(&src, &tgt, &params)
-        .map(|r| frame.pose_out(&r.transform))
+    rcp_geom::icp(src, tgt, &params)
+        .map(|r| r.transform)
         .map_err(|e| PoseError::Input(format!("ICP refinement: {e}")))
 }
 
@@ -473,14 +483,15 @@ fn refine_onto(
     let clouds = Clouds::new(src, target)?;
     let hulls = clouds.hulls(visibility::hull_directions());
     let first = first_search(&clouds, &hulls, given, range_deg)?;
-    if clouds.uncut_check(&first.answer) <= CUT_DOUBT {
+    let check = clouds.check_hulls();
+    if check.uncut(&first.answer) <= CUT_DOUBT {
         return Ok(first.answer);
     }
     // Clouds not cut by one plane each (a range sensor's views) leave even the true pose over
     // the doubt, and the cut cost then misleads: only an answer that keeps the one cut
     // replaces the first search's.
     let second = second_search(&clouds, &hulls, &first, range_deg);
-    Ok(if clouds.uncut_check(&second) <= CUT_DOUBT {
+    Ok(if check.uncut(&second) <= CUT_DOUBT {
         second
     } else {
         first.answer
@@ -527,10 +538,11 @@ impl<'a> Clouds<'a> {
             .trimmed_cost(&pose.apply_all(self.src), RANKING_KEEP)
     }
 
-    /// The cut cost of `pose` along [`visibility::cut_check_directions`], which decides whether
-    /// the second search runs.
-    fn uncut_check(&self, pose: &RigidTransform) -> f32 {
-        self.hulls(visibility::cut_check_directions()).uncut(pose)
+    /// Both clouds' hulls along [`visibility::cut_check_directions`]: their cut cost of the
+    /// first search's answer decides whether the second search runs, and of its answer
+    /// whether that is kept.
+    fn check_hulls(&self) -> visibility::Hulls<'_> {
+        self.hulls(visibility::cut_check_directions())
     }
 }
 
@@ -736,14 +748,17 @@ impl RcpPoseEstimator {
         Ok(frame.pose_out(&pose))
     }
 
-    /// [`RcpPoseEstimator::pose`] refined by [`refine_with_icp`].
+    /// [`RcpPoseEstimator::pose`] refined by [`refine_with_icp`], both in the pair's frame.
     pub fn pose_refined_by_icp(
         &self,
         src: &[[f32; 3]],
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<RigidTransform, PoseError> {
-        refine_with_icp(src, tgt, &self.pose(src, tgt, iterations)?)
+        let frame = InputFrame::for_source(src);
+        let (src, tgt) = frame.clouds_in(src, tgt);
+        let start = self.pose_in_frame(&src, &tgt, iterations)?;
+        Ok(frame.pose_out(&icp_from(&src, &tgt, start)?))
     }
 }
 
@@ -977,6 +992,7 @@ mod tests {
             ..Default::default()
         };
         let pair = rcp_sim::generate_pose_detail(ShapeSplit::Validation, 3_000_021, &cfg).pair;
+        assert!(InputFrame::for_source(&pair.src).is_identity());
         let truth = crate::train::transform_of(&pair).unwrap();
         let icp = rcp_geom::icp(&pair.src, &pair.tgt, &rcp_geom::IcpParams::default())
             .unwrap()
@@ -986,9 +1002,9 @@ mod tests {
         let hulls = clouds.hulls(visibility::hull_directions());
         let range = default_rotation_range_deg();
         let first = first_search(&clouds, &hulls, &[icp], range).unwrap();
-        assert!(clouds.uncut_check(&first.answer) > CUT_DOUBT);
+        assert!(clouds.check_hulls().uncut(&first.answer) > CUT_DOUBT);
         let second = second_search(&clouds, &hulls, &first, range);
-        assert!(clouds.uncut_check(&second) > CUT_DOUBT);
+        assert!(clouds.check_hulls().uncut(&second) > CUT_DOUBT);
         assert!(truth.inverse().compose(&second).angle_degrees() > 10.0);
         let served = refine_with_plane_icp(&pair.src, &pair.tgt, &icp, range).unwrap();
         assert_eq!(served, first.answer);
@@ -1010,9 +1026,13 @@ mod tests {
         let first = first_search(&clouds, &hulls, &identity, range).unwrap();
         let slid = truth.inverse().compose(&first.answer).translation.norm();
         assert!(slid > 0.1, "the case needs the second search: {slid} off");
-        let doubt = clouds.uncut_check(&first.answer);
+        let doubt = clouds.check_hulls().uncut(&first.answer);
         assert!(doubt > CUT_DOUBT, "{doubt}");
         let second = second_search(&clouds, &hulls, &first, range);
         assert_lands_on(&truth, &second, 1.0);
+        // it keeps the one cut, so it replaces the first answer
+        assert!(clouds.check_hulls().uncut(&second) <= CUT_DOUBT);
+        let served = refine_with_plane_icp(&p.src, &p.tgt, &identity[0], range).unwrap();
+        assert_eq!(served, second);
     }
 }

@@ -159,6 +159,19 @@ pub struct EvalOptions {
     pub oracle_confidence: bool,
 }
 
+/// The ICP start that rcpd's refinement gets: ICP from identity in the pair's frame
+/// ([`crate::frame::InputFrame`]), which is `icp_pose` (the baseline row's, computed on the
+/// pair as it is) where the frame leaves the pair alone.
+fn served_icp_start(
+    pair: &PosePair,
+    icp_pose: RigidTransform,
+) -> Result<RigidTransform, PoseError> {
+    if crate::frame::InputFrame::for_source(&pair.src).is_identity() {
+        return Ok(icp_pose);
+    }
+    crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &RigidTransform::identity())
+}
+
 /// [`evaluate`] with [`EvalOptions`].
 pub fn evaluate_with(
     est: &RcpPoseEstimator,
@@ -197,6 +210,12 @@ pub fn evaluate_with(
             .map(|r| r.transform)
             .map_err(|e| PoseError::Input(format!("pair {name}: ICP: {e}")))?;
         let icp_ms = t.elapsed().as_secs_f64() * 1e3;
+        let served_icp = if plane {
+            served_icp_start(pair, icp_pose)
+                .map_err(|e| PoseError::Input(format!("pair {name}: ICP in the frame: {e}")))?
+        } else {
+            icp_pose
+        };
         let refined = match opts.refine {
             Some(how) => {
                 let t = Instant::now();
@@ -204,7 +223,7 @@ pub fn evaluate_with(
                     Refinement::Plane => crate::estimator::refine_with_plane_icp_from(
                         &pair.src,
                         &pair.tgt,
-                        &[pred, icp_pose],
+                        &[pred, served_icp],
                         est.rotation_range_deg(),
                     ),
                     Refinement::Icp => {
@@ -224,7 +243,7 @@ pub fn evaluate_with(
             let r = crate::estimator::refine_with_plane_icp(
                 &pair.src,
                 &pair.tgt,
-                &icp_pose,
+                &served_icp,
                 est.rotation_range_deg(),
             )
             .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;

@@ -3,10 +3,14 @@
 //! The pose network and the refinement's constants (the 0.08 cut distance, the ±0.5 shift
 //! grids, the trimmed fits) belong to the protocol's clouds: objects in the unit sphere, the
 //! source near the origin. A client's clouds are in its own units and places: a car crop of
-//! radius 2.5 m at 30 m from the sensor, or a part of 5 cm. Measured on 30 validation pairs
-//! (seed 3000000, 7 iterations, served refinement) scaled about the origin, Error(R) / Error(t)
-//! in the pair's units: as simulated 0.50 deg / 0.0026; x10 20.0 deg / 1.35 (median 0.46 deg);
-//! x0.1 0.60 deg / 0.0003 with the network alone at 75.5 deg (13.7 unscaled).
+//! radius 2.5 m at 30 m from the sensor, or a part of 5 cm. Measured without the frame on 30
+//! validation pairs (seed 3000000, 7 iterations, served refinement) scaled about the origin,
+//! Error(R) / Error(t) in the pair's units: as simulated 0.50 deg / 0.0026; x10 20.0 deg / 1.35
+//! (median 0.46 deg); x0.1 0.60 deg / 0.0003 with the network alone at 75.5 deg (13.7
+//! unscaled). In the frame both scaled sets give 0.50 deg (the network alone 13.5).
+//!
+//! The radius is the farthest point's, so a single outlier far from the object shrinks the
+//! frame; the bounds are a step (a source of radius 1.49 stays, 1.51 is scaled to 1).
 //!
 //! [`InputFrame::for_source`] leaves a pair whose source looks like the protocol's untouched,
 //! so those requests are computed exactly as before. Any other pair is moved so that the

@@ -151,8 +151,9 @@ pub fn generate_flow_detail(kind: SceneKind, seed: u64, cfg: &SimConfig) -> Flow
     }
 }
 
-/// ModelNet40-like registration pair (2048 points in the unit sphere, partial, noisy), with the
-/// true transform (maps src onto tgt).
+/// ModelNet40-like registration pair (2048 points in the unit sphere, each cloud cut to 70 % by
+/// a plane, noisy), with the true transform (maps src onto tgt); [`generate_pose_detail`] takes
+/// other [`PoseConfig`]s.
 pub fn generate_pose_pair(split: ShapeSplit, seed: u64) -> PosePair {
     generate_pose_detail(split, seed, &SimConfig::default()).pair
 }

@@ -1,6 +1,8 @@
 //! ModelNet40-like registration pairs under the RPMNet "partial + noise" protocol: 2048 surface
 //! points in the unit sphere, each cloud cropped to 70 % by its own random plane, rotation up to
 //! 45 degrees about each axis, translation in [-0.5, 0.5], noise N(0, 0.01) clipped at 0.05.
+//! [`PoseConfig`] changes the point count and the crop ([`Crop::View`]: what a depth camera
+//! sees).
 
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
@@ -32,6 +34,13 @@ pub const VIEW_DISTANCE: f64 = 3.0;
 
 /// Largest angle between the two viewpoints of a [`Crop::View`] pair (uniform over that cap).
 pub const VIEW_SPREAD_DEG: f64 = 60.0;
+
+/// Fewest points a [`Crop::View`] cloud keeps (the fewest rcpd accepts): viewpoints that see
+/// less of a thin shape edge-on are drawn again, up to [`VIEW_DRAWS`] times.
+pub const VIEW_MIN_POINTS: usize = 64;
+
+/// Viewpoint pairs a [`Crop::View`] pair may draw before it keeps the last, however small.
+pub const VIEW_DRAWS: usize = 32;
 
 /// How far behind the surface a depth camera sees (through a pixel) a [`Crop::View`] point may
 /// lie and still count as seen: the depth changes across a pixel on slanted surfaces.
@@ -72,7 +81,7 @@ pub struct PoseDetail {
     pub pair: PosePair,
     /// None when the shape came from the mesh library.
     pub family: Option<Family>,
-    /// The 2048 points both clouds were cut from (unit sphere, object frame).
+    /// The [`PoseConfig::points`] points both clouds were cut from (unit sphere, object frame).
     pub base: Vec<[f32; 3]>,
     /// Row i of src is base[src_index[i]] plus noise; row i of tgt is T base[tgt_index[i]] plus
     /// noise.
@@ -243,12 +252,22 @@ pub fn generate(
             plane_crop(&base, cfg.keep, rng),
         ),
         Crop::View => {
-            let src_view: Vector3<f64> = crate::random_unit_quaternion(rng) * Vector3::z();
-            let tgt_view = direction_near(&src_view, VIEW_SPREAD_DEG, rng);
-            (
-                view_crop(&shape, fit, &base, &src_view),
-                view_crop(&shape, fit, &base, &tgt_view),
-            )
+            let mut views = || {
+                let src_view: Vector3<f64> = crate::random_unit_quaternion(rng) * Vector3::z();
+                let tgt_view = direction_near(&src_view, VIEW_SPREAD_DEG, rng);
+                (
+                    view_crop(&shape, fit, &base, &src_view),
+                    view_crop(&shape, fit, &base, &tgt_view),
+                )
+            };
+            let mut pair = views();
+            for _ in 1..VIEW_DRAWS {
+                if pair.0.len().min(pair.1.len()) >= VIEW_MIN_POINTS {
+                    break;
+                }
+                pair = views();
+            }
+            pair
         }
     };
     src_index.shuffle(rng);

@@ -309,15 +309,15 @@ fn a_pose_request_in_metres_far_from_the_origin_is_served_in_the_trained_frame()
     let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, 3_000_000);
     let m = pair.transform.expect("simulated pairs know their motion");
     let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
-    let (scale, away) = (10.0f32, [30.0f32, -4.0, 1.0]);
+    let (scale, offset) = (10.0f32, [30.0f32, -4.0, 1.0]);
     let place = |points: &[[f32; 3]]| -> Vec<[f32; 3]> {
-        let at = |p: &[f32; 3], k: usize| p[k] * scale + away[k];
+        let at = |p: &[f32; 3], k: usize| p[k] * scale + offset[k];
         points
             .iter()
             .map(|p| [at(p, 0), at(p, 1), at(p, 2)])
             .collect()
     };
-    let away = rcp_geom::nalgebra::Vector3::new(30.0, -4.0, 1.0);
+    let away = rcp_geom::nalgebra::Vector3::from(offset.map(f64::from));
     let r = truth.rotation;
     let placed = RigidTransform::new(r, truth.translation * scale as f64 + away - r * away);
     let src = place(&pair.src);

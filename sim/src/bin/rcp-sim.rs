@@ -78,9 +78,10 @@ enum Command {
         /// Directory of extra .ply/.obj meshes (training split only).
         #[arg(long)]
         meshes: Option<PathBuf>,
-        /// Points sampled on each shape before the crops (the protocol's 2048; each cloud
-        /// keeps 70 % of them). Other counts draw other samples from the same seeds.
-        #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(64..=65536))]
+        /// Points sampled on each shape before the crops (the protocol's 2048; a plane crop
+        /// keeps 70 % of them, so 92..=46811 gives clouds of rcpd's 64..=32768 points). Other
+        /// counts draw other samples from the same seeds.
+        #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(92..=46811))]
         points: u32,
         /// How each cloud is made partial: `plane` (the protocol's 70 % crop by a random
         /// plane) or `view` (the points a depth camera sees from a random direction 3 away:
