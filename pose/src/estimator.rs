@@ -107,8 +107,7 @@ impl RcpPoseEstimator {
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<RigidTransform, PoseError> {
-        let frame = InputFrame::for_source(src);
-        let (s, t) = frame.clouds_in(src, tgt);
+        let (frame, s, t) = InputFrame::pair_in(src, tgt);
         Ok(frame.pose_out(&self.pose_in_frame(&s, &t, iterations)?))
     }
 
@@ -140,8 +139,7 @@ impl RcpPoseEstimator {
         iterations: usize,
         truth: &RigidTransform,
     ) -> Result<Vec<RigidTransform>, PoseError> {
-        let frame = InputFrame::for_source(src);
-        let (src, tgt) = frame.clouds_in(src, tgt);
+        let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
         let truth = frame.pose_in(truth);
         let labels = |points: &[[f32; 3]]| {
             crate::overlap::overlap_labels(points, &truth, &tgt, crate::overlap::OVERLAP_RADIUS)
@@ -161,8 +159,7 @@ impl RcpPoseEstimator {
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<Vec<RigidTransform>, PoseError> {
-        let frame = InputFrame::for_source(src);
-        let (src, tgt) = frame.clouds_in(src, tgt);
+        let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
         let out = self
             .net
             .forward(&src, &tgt, iterations, self.mode)
@@ -191,8 +188,7 @@ pub fn refine_with_icp(
     tgt: &[[f32; 3]],
     start: &RigidTransform,
 ) -> Result<RigidTransform, PoseError> {
-    let frame = InputFrame::for_source(src);
-    let (src, tgt) = frame.clouds_in(src, tgt);
+    let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
     Ok(frame.pose_out(&icp_from(&src, &tgt, frame.pose_in(start))?))
 }
 
@@ -461,8 +457,7 @@ pub fn refine_with_plane_icp_from(
     given: &[RigidTransform],
     range_deg: f64,
 ) -> Result<RigidTransform, PoseError> {
-    let frame = InputFrame::for_source(src);
-    let (src, tgt) = frame.clouds_in(src, tgt);
+    let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
     let given: Vec<RigidTransform> = given.iter().map(|g| frame.pose_in(g)).collect();
     let pose = refine_onto(
         &src,
@@ -733,8 +728,7 @@ impl RcpPoseEstimator {
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<RigidTransform, PoseError> {
-        let frame = InputFrame::for_source(src);
-        let (src, tgt) = frame.clouds_in(src, tgt);
+        let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
         let network = self.pose_in_frame(&src, &tgt, iterations)?;
         // one index of the target serves ICP and the refinement
         let target = rcp_geom::IcpTarget::new(&tgt, true);
@@ -755,8 +749,7 @@ impl RcpPoseEstimator {
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<RigidTransform, PoseError> {
-        let frame = InputFrame::for_source(src);
-        let (src, tgt) = frame.clouds_in(src, tgt);
+        let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
         let start = self.pose_in_frame(&src, &tgt, iterations)?;
         Ok(frame.pose_out(&icp_from(&src, &tgt, start)?))
     }

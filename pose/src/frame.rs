@@ -95,6 +95,13 @@ impl InputFrame {
         self.scale
     }
 
+    /// The frame of `src` ([`Self::for_source`]) with both clouds in it.
+    pub fn pair_in<'a>(src: &'a [[f32; 3]], tgt: &'a [[f32; 3]]) -> (Self, Cloud<'a>, Cloud<'a>) {
+        let frame = Self::for_source(src);
+        let (src, tgt) = frame.clouds_in(src, tgt);
+        (frame, src, tgt)
+    }
+
     /// Both clouds in the frame; borrowed as they are when the frame is the identity.
     pub fn clouds_in<'a>(
         &self,
