@@ -9,7 +9,9 @@
 //!   plane`: 52 starts, the default rotation range) from the shipped pose network's
 //!   7-iteration pose and ICP's on a 2048-point validation pair (`plane-served`, whose answer
 //!   the first search settles), and from the identity on a training pair whose first answer is
-//!   doubted, so the second search runs too (`plane-doubted`).
+//!   doubted, so the second search runs too (`plane-doubted`); both again with the search's
+//!   ICPs on every fourth source point (`rcpd --pose-search-stride 4`: `plane-stride4`,
+//!   `plane-doubted-stride4`).
 //!
 //! `RAYON_NUM_THREADS=1 cargo bench -p rcp-benches --bench refine` (one thread: one rcpd worker)
 
@@ -21,7 +23,9 @@ use rcp_geom::{IcpParams, RigidTransform, icp};
 use rcp_geom::{PatchRefineParams, refine_flow_by_patches};
 use rcp_model::RcpFlowEstimator;
 use rcp_pose::RcpPoseEstimator;
-use rcp_pose::estimator::{default_rotation_range_deg, refine_with_plane_icp_from};
+use rcp_pose::estimator::{
+    default_rotation_range_deg, refine_with_plane_icp_from, refine_with_plane_icp_thinned_from,
+};
 use rcp_sim::{SceneKind, ShapeSplit, generate_flow_sample, generate_pose_pair, sample_points};
 
 #[global_allocator]
@@ -103,6 +107,14 @@ fn pose(c: &mut Criterion) {
             ))
         })
     });
+    // `rcpd --pose-search-stride 4`: the search's ICPs fit every fourth source point first
+    g.bench_function("plane-stride4/2048", |b| {
+        b.iter(|| {
+            black_box(refine_with_plane_icp_thinned_from(
+                &pair.src, &pair.tgt, &starts, range, 4,
+            ))
+        })
+    });
     // training pair 706 from the identity: the first search slides and its answer is doubted
     // (the estimator's test `an_answer_that_breaks_the_one_cut_is_searched_again`), so this
     // times both searches
@@ -115,6 +127,17 @@ fn pose(c: &mut Criterion) {
                 &doubted.tgt,
                 &identity,
                 range,
+            ))
+        })
+    });
+    g.bench_function("plane-doubted-stride4/2048", |b| {
+        b.iter(|| {
+            black_box(refine_with_plane_icp_thinned_from(
+                &doubted.src,
+                &doubted.tgt,
+                &identity,
+                range,
+                4,
             ))
         })
     });

@@ -20,6 +20,8 @@ pub struct RcpPoseEstimator {
     mode: Mode,
     /// Per-axis rotation range of [`RcpPoseEstimator::pose_refined_by_plane_icp`]'s answers.
     rotation_range_deg: f64,
+    /// [`RcpPoseEstimator::set_search_stride`].
+    search_stride: usize,
 }
 
 impl RcpPoseEstimator {
@@ -30,6 +32,7 @@ impl RcpPoseEstimator {
             net: RcpPoseNet::new(vb, &w.config)?,
             mode: w.config.inference_mode(),
             rotation_range_deg: default_rotation_range_deg(),
+            search_stride: 1,
         })
     }
 
@@ -46,6 +49,7 @@ impl RcpPoseEstimator {
             net: RcpPoseNet::new(vb, cfg)?,
             mode: cfg.inference_mode(),
             rotation_range_deg: default_rotation_range_deg(),
+            search_stride: 1,
         })
     }
 
@@ -96,6 +100,24 @@ impl RcpPoseEstimator {
 
     pub fn rotation_range_deg(&self) -> f64 {
         self.rotation_range_deg
+    }
+
+    /// Runs the search ICPs of [`RcpPoseEstimator::pose_refined_by_plane_icp`] on every
+    /// `stride`-th source point ([`refine_with_plane_icp_thinned_from`]): lower latency for
+    /// some accuracy (see [`MAX_SEARCH_STRIDE`]). 1, the default, fits the whole source.
+    /// Refused outside 1..=[`MAX_SEARCH_STRIDE`].
+    pub fn set_search_stride(&mut self, stride: usize) -> Result<(), PoseError> {
+        if !(1..=MAX_SEARCH_STRIDE).contains(&stride) {
+            return Err(PoseError::Input(format!(
+                "search stride {stride}: give 1 (the whole source) to {MAX_SEARCH_STRIDE}"
+            )));
+        }
+        self.search_stride = stride;
+        Ok(())
+    }
+
+    pub fn search_stride(&self) -> usize {
+        self.search_stride
     }
 
     /// The motion mapping `src` onto `tgt` after `iterations` iterations (0 = initial pose).
@@ -209,6 +231,29 @@ fn icp_from(
 
 /// Alternations of each start of [`refine_with_plane_icp`].
 pub const PLANE_ICP_ITERATIONS: usize = 30;
+
+/// The largest stride of [`refine_with_plane_icp_thinned_from`] (`rcpd --pose-search-stride`).
+/// The search's ICPs are most of a refinement's cost, each mostly nearest-neighbour queries,
+/// so fitting every `stride`-th source point (then [`THINNED_SEARCH_FULL_ITERATIONS`] on the
+/// whole source) cuts the latency. It costs accuracy, measured in session 14 (7 iterations;
+/// Error(R) deg / Error(t), pairs under 2 deg and 0.02, ms per pair of the served row with
+/// the network, one thread; `runs/eval-s14/`). The selection set (seeds 3000000 and
+/// 5000000, 30 pairs each; 7000000, 50; 9000000, 100): stride 1 0.76 / 0.0052, 202 of 210,
+/// 1650 ms; stride 3 without the whole-source alternations 1.10 / 0.0110, 201, 899 ms;
+/// stride 3 1.06 / 0.0108, 201, 1144 ms; stride 4 0.77 / 0.0084, 204, 1017 ms. Stride 4 on
+/// the 350 pairs of the reported (1000000), fresh (11000000) and clean (15000000-15000199)
+/// splits: 333 ok against 338, among them a 39-degree miss and slides of 0.35-0.74 that
+/// stride 1 does not make. Real meshes of seed 0: 40 of 40 either way.
+pub const MAX_SEARCH_STRIDE: usize = 8;
+
+/// Alternations on the whole source after each thinned search ICP
+/// ([`refine_with_plane_icp_thinned_from`]): they bring each answer to where a whole fit
+/// settles before the costs rank it (stride 3: 1.06 deg / 0.0108 with, 1.10 / 0.0110 without).
+pub const THINNED_SEARCH_FULL_ITERATIONS: usize = 5;
+
+/// The fewest points a thinned source keeps: the stride is lowered for smaller clouds (a
+/// depth camera's views of a far object, 116-1020 points).
+pub const THINNED_SEARCH_MIN_POINTS: usize = 256;
 
 /// Angles (degrees) by which [`refine_with_plane_icp`] also turns its start, about each axis
 /// through the source's centroid, both ways. Measured on 30 selection pairs (seed 3000000,
@@ -457,14 +502,23 @@ pub fn refine_with_plane_icp_from(
     given: &[RigidTransform],
     range_deg: f64,
 ) -> Result<RigidTransform, PoseError> {
+    refine_with_plane_icp_thinned_from(src, tgt, given, range_deg, 1)
+}
+
+/// [`refine_with_plane_icp_from`] whose search ICPs fit every `stride`-th source point first
+/// ([`MAX_SEARCH_STRIDE`], [`THINNED_SEARCH_FULL_ITERATIONS`], [`THINNED_SEARCH_MIN_POINTS`]);
+/// the last fit uses the whole source. Stride 1 is [`refine_with_plane_icp_from`].
+pub fn refine_with_plane_icp_thinned_from(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    given: &[RigidTransform],
+    range_deg: f64,
+    stride: usize,
+) -> Result<RigidTransform, PoseError> {
     let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
     let given: Vec<RigidTransform> = given.iter().map(|g| frame.pose_in(g)).collect();
-    let pose = refine_onto(
-        &src,
-        &rcp_geom::IcpTarget::new(&tgt, true),
-        &given,
-        range_deg,
-    )?;
+    let target = rcp_geom::IcpTarget::new(&tgt, true);
+    let pose = refine_onto(&src, &target, &given, range_deg, stride)?;
     Ok(frame.pose_out(&pose))
 }
 
@@ -474,8 +528,9 @@ fn refine_onto(
     target: &rcp_geom::IcpTarget,
     given: &[RigidTransform],
     range_deg: f64,
+    stride: usize,
 ) -> Result<RigidTransform, PoseError> {
-    let clouds = Clouds::new(src, target)?;
+    let clouds = Clouds::new(src, target, stride)?;
     let hulls = clouds.hulls(visibility::hull_directions());
     let first = first_search(&clouds, &hulls, given, range_deg)?;
     let check = clouds.check_hulls();
@@ -493,15 +548,21 @@ fn refine_onto(
     })
 }
 
-/// Both clouds of a refinement, indexed.
+/// Both clouds of a refinement, indexed, and the source the search's ICPs fit first.
 struct Clouds<'a> {
     src: &'a [[f32; 3]],
+    /// Every [`Clouds::thinning_stride`]-th source point, or None to fit the whole source.
+    thinned: Option<Vec<[f32; 3]>>,
     src_index: rcp_geom::KnnIndex,
     target: &'a rcp_geom::IcpTarget<'a>,
 }
 
 impl<'a> Clouds<'a> {
-    fn new(src: &'a [[f32; 3]], target: &'a rcp_geom::IcpTarget<'a>) -> Result<Self, PoseError> {
+    fn new(
+        src: &'a [[f32; 3]],
+        target: &'a rcp_geom::IcpTarget<'a>,
+        stride: usize,
+    ) -> Result<Self, PoseError> {
         if src.len() < 3 || target.points.len() < 3 {
             return Err(PoseError::Input(format!(
                 "plane ICP refinement needs 3 points per cloud, got {} and {}",
@@ -509,11 +570,36 @@ impl<'a> Clouds<'a> {
                 target.points.len()
             )));
         }
+        let stride = Self::thinning_stride(src.len(), stride);
         Ok(Self {
             src,
+            thinned: (stride > 1).then(|| src.iter().step_by(stride).copied().collect()),
             src_index: rcp_geom::KnnIndex::new(src),
             target,
         })
+    }
+
+    /// `stride`, lowered so that the thinned source of `len` points keeps at least
+    /// [`THINNED_SEARCH_MIN_POINTS`] (1 where it cannot).
+    fn thinning_stride(len: usize, stride: usize) -> usize {
+        (len / THINNED_SEARCH_MIN_POINTS).clamp(1, stride.max(1))
+    }
+
+    /// A search ICP from `start` fitting the nearest `keep` share: [`PLANE_ICP_ITERATIONS`]
+    /// on the whole source, or on the thinned one and then
+    /// [`THINNED_SEARCH_FULL_ITERATIONS`] on the whole.
+    fn search_icp(&self, start: RigidTransform, keep: f64) -> RigidTransform {
+        let Some(thinned) = &self.thinned else {
+            return rcp_geom::trimmed_icp(self.src, self.target, start, PLANE_ICP_ITERATIONS, keep);
+        };
+        let coarse = rcp_geom::trimmed_icp(thinned, self.target, start, PLANE_ICP_ITERATIONS, keep);
+        rcp_geom::trimmed_icp(
+            self.src,
+            self.target,
+            coarse,
+            THINNED_SEARCH_FULL_ITERATIONS,
+            keep,
+        )
     }
 
     /// Both clouds' hulls along `directions`.
@@ -596,7 +682,7 @@ fn first_search(
         }
     }
     let refine = |s: &RigidTransform| {
-        let r = rcp_geom::trimmed_icp(src, target, *s, PLANE_ICP_ITERATIONS, keep);
+        let r = clouds.search_icp(*s, keep);
         (r, clouds.cost(&r))
     };
     let mut candidates = vec![(*start, clouds.cost(start))];
@@ -634,7 +720,7 @@ fn second_search(
     let cut_hulls = clouds.hulls(visibility::cut_directions());
     let cost = |t: &RigidTransform| clouds.cost(t) + CUT_WEIGHT * cut_hulls.uncut(t);
     let refine = |s: &RigidTransform| {
-        let r = rcp_geom::trimmed_icp(src, target, *s, PLANE_ICP_ITERATIONS, SECOND_SEARCH_KEEP);
+        let r = clouds.search_icp(*s, SECOND_SEARCH_KEEP);
         (r, cost(&r))
     };
     // the `count` shifts of `pose` by `grid` that place the source best: first by the trimmed
@@ -738,7 +824,13 @@ impl RcpPoseEstimator {
         if let Ok(r) = icp {
             starts.push(r.transform);
         }
-        let pose = refine_onto(&src, &target, &starts, self.rotation_range_deg)?;
+        let pose = refine_onto(
+            &src,
+            &target,
+            &starts,
+            self.rotation_range_deg,
+            self.search_stride,
+        )?;
         Ok(frame.pose_out(&pose))
     }
 
@@ -811,6 +903,52 @@ mod tests {
             "{turned} deg; the source's centre {} m off",
             off.norm()
         );
+    }
+
+    #[test]
+    fn a_thinned_search_keeps_small_clouds_whole_and_stride_one_fits_every_point() {
+        // a protocol crop (1434 points), a view of a far object, a small view, a dense cloud
+        for (len, stride, thinned) in [(1434, 4, 4), (700, 4, 2), (300, 4, 1), (1434, 1, 1)] {
+            assert_eq!(
+                Clouds::thinning_stride(len, stride),
+                thinned,
+                "{len} points"
+            );
+        }
+        let src: Vec<[f32; 3]> = (0..1434).map(|i| [i as f32, 0.0, 0.0]).collect();
+        let target = rcp_geom::IcpTarget::new(&src, true);
+        let thinned = Clouds::new(&src, &target, 4).unwrap().thinned.unwrap();
+        assert_eq!(thinned.len(), 359);
+        assert_eq!((thinned[0], thinned[1]), (src[0], src[4]));
+        assert!(Clouds::new(&src, &target, 1).unwrap().thinned.is_none());
+        let mut est = RcpPoseEstimator::with_seed(0, &PoseConfig::default()).unwrap();
+        assert_eq!(est.search_stride(), 1);
+        for bad in [0, MAX_SEARCH_STRIDE + 1] {
+            let err = est.set_search_stride(bad).unwrap_err().to_string();
+            assert!(err.contains("search stride"), "{err}");
+        }
+        est.set_search_stride(MAX_SEARCH_STRIDE).unwrap();
+        assert_eq!(est.search_stride(), MAX_SEARCH_STRIDE);
+    }
+
+    /// The thinned search from ICP's pose on a validation pair: stride 1 is the served
+    /// refinement exactly, stride 4 lands within 2 degrees and 0.02 of the truth too.
+    #[test]
+    fn a_search_thinned_to_every_fourth_point_still_registers_a_protocol_pair() {
+        let pair = generate_pose_pair(ShapeSplit::Validation, 3_000_001);
+        let truth = crate::train::transform_of(&pair).unwrap();
+        let icp = rcp_geom::icp(&pair.src, &pair.tgt, &rcp_geom::IcpParams::default())
+            .unwrap()
+            .transform;
+        let range = default_rotation_range_deg();
+        let whole = refine_with_plane_icp_from(&pair.src, &pair.tgt, &[icp], range).unwrap();
+        let one =
+            refine_with_plane_icp_thinned_from(&pair.src, &pair.tgt, &[icp], range, 1).unwrap();
+        assert_eq!(one, whole);
+        let four =
+            refine_with_plane_icp_thinned_from(&pair.src, &pair.tgt, &[icp], range, 4).unwrap();
+        assert_ne!(four, whole, "the thinned search fits other points");
+        assert_lands_on(&truth, &four, 2.0);
     }
 
     #[test]
@@ -991,7 +1129,7 @@ mod tests {
             .unwrap()
             .transform;
         let target = rcp_geom::IcpTarget::new(&pair.tgt, true);
-        let clouds = Clouds::new(&pair.src, &target).unwrap();
+        let clouds = Clouds::new(&pair.src, &target, 1).unwrap();
         let hulls = clouds.hulls(visibility::hull_directions());
         let range = default_rotation_range_deg();
         let first = first_search(&clouds, &hulls, &[icp], range).unwrap();
@@ -1012,7 +1150,7 @@ mod tests {
         let p = generate_pose_pair(ShapeSplit::Train, 706);
         let truth = crate::train::transform_of(&p).unwrap();
         let target = rcp_geom::IcpTarget::new(&p.tgt, true);
-        let clouds = Clouds::new(&p.src, &target).unwrap();
+        let clouds = Clouds::new(&p.src, &target, 1).unwrap();
         let range = default_rotation_range_deg();
         let hulls = clouds.hulls(visibility::hull_directions());
         let identity = [RigidTransform::identity()];

@@ -220,11 +220,12 @@ pub fn evaluate_with(
             Some(how) => {
                 let t = Instant::now();
                 let r = match how {
-                    Refinement::Plane => crate::estimator::refine_with_plane_icp_from(
+                    Refinement::Plane => crate::estimator::refine_with_plane_icp_thinned_from(
                         &pair.src,
                         &pair.tgt,
                         &[pred, served_icp],
                         est.rotation_range_deg(),
+                        est.search_stride(),
                     ),
                     Refinement::Icp => {
                         crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &pred)
@@ -240,11 +241,12 @@ pub fn evaluate_with(
         };
         let icp_refined = if plane {
             let t = Instant::now();
-            let r = crate::estimator::refine_with_plane_icp(
+            let r = crate::estimator::refine_with_plane_icp_thinned_from(
                 &pair.src,
                 &pair.tgt,
-                &served_icp,
+                &[served_icp],
                 est.rotation_range_deg(),
+                est.search_stride(),
             )
             .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
             Some((
@@ -423,6 +425,10 @@ pub struct EvalPoseArgs {
     /// `rcpd --pose-rotation-range` (default: the trained 45 + 10; 180 = no preference)
     #[arg(long)]
     pub rotation_range: Option<f64>,
+    /// `--refine-plane` fits every N-th source point in its search first, as
+    /// `rcpd --pose-search-stride` (default 1: the whole source; at most 8)
+    #[arg(long, value_name = "N")]
+    pub search_stride: Option<usize>,
     /// Diagnostic: replace the model's Kabsch confidences by the true overlap of each source
     /// point (needs the pairs' transforms); measures what better confidences would give
     #[arg(long)]
@@ -482,6 +488,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     if let Some(r) = args.rotation_range {
         est.set_rotation_range_deg(r)?;
+    }
+    if let Some(n) = args.search_stride {
+        est.set_search_stride(n)?;
     }
     if let Some(on) = args.point_to_plane {
         est.set_point_to_plane(on);

@@ -159,6 +159,9 @@ pub struct EstimatorOptions {
     pub pose_refine: PoseRefine,
     /// Per-axis rotation range (degrees) the plane refinement prefers its answer in.
     pub pose_rotation_range_deg: f64,
+    /// The plane refinement's search fits every N-th source point first (1: the whole
+    /// source; `rcp_pose::estimator::MAX_SEARCH_STRIDE`).
+    pub pose_search_stride: usize,
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
@@ -198,6 +201,7 @@ pub fn build(
             options.flow_refine_params(),
             options.pose_refine,
             options.pose_rotation_range_deg,
+            options.pose_search_stride,
             options.pose_second_start,
         )?)),
     }
@@ -223,6 +227,7 @@ mod tests {
             flow_refine_object_search: 0.5,
             pose_refine: PoseRefine::Plane,
             pose_rotation_range_deg: 55.0,
+            pose_search_stride: 1,
             pose_second_start: None,
             icp: crate::icp::IcpSettings::default(),
         }

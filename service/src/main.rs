@@ -78,6 +78,14 @@ struct Args {
     #[arg(long, default_value_t = rcp_pose::estimator::default_rotation_range_deg(),
           value_parser = rotation_degrees)]
     pose_rotation_range: f64,
+    /// `--pose-refine plane` runs its search ICPs on every N-th source point first, then 5
+    /// alternations on the whole source, and the last fit on the whole source: lower latency
+    /// for some accuracy. Measured (one thread, 2048-point protocol pairs): N = 4 took the
+    /// served pose from 1.65 s to 1.02 s per pair and made 5 more misses in 350 pairs
+    /// (README, "Registration as served"). Default 1: the whole source.
+    #[arg(long, value_name = "N", default_value_t = 1,
+          value_parser = clap::value_parser!(u16).range(1..=rcp_pose::estimator::MAX_SEARCH_STRIDE as i64))]
+    pose_search_stride: u16,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
     /// pose, at twice the cost; `false`: the network's own start only. Default: what the pose
@@ -204,6 +212,7 @@ fn main() -> ExitCode {
             flow_refine_object_search: args.flow_refine_object_search,
             pose_refine: args.pose_refine,
             pose_rotation_range_deg: args.pose_rotation_range,
+            pose_search_stride: usize::from(args.pose_search_stride),
             pose_second_start: args.pose_second_start,
             icp: IcpSettings {
                 max_iterations: args.icp_max_iterations,
@@ -245,7 +254,10 @@ fn main() -> ExitCode {
                 .expect("a value")
                 .get_name(),
             if args.pose_refine == PoseRefine::Plane {
-                format!(" rotation_range={}", args.pose_rotation_range)
+                format!(
+                    " rotation_range={} search_stride={}",
+                    args.pose_rotation_range, args.pose_search_stride
+                )
             } else {
                 String::new()
             }

@@ -65,6 +65,7 @@ impl RcpEstimator {
         flow_refine: Option<PatchRefineParams>,
         pose_refine: PoseRefine,
         pose_rotation_range_deg: f64,
+        pose_search_stride: usize,
         pose_second_start: Option<bool>,
     ) -> Result<Self, RcpLoadError> {
         let flow = match flow_weights {
@@ -89,6 +90,11 @@ impl RcpEstimator {
         pose.set_rotation_range_deg(pose_rotation_range_deg)
             .map_err(|source| RcpLoadError::Pose {
                 origin: "--pose-rotation-range".to_string(),
+                source,
+            })?;
+        pose.set_search_stride(pose_search_stride)
+            .map_err(|source| RcpLoadError::Pose {
+                origin: "--pose-search-stride".to_string(),
                 source,
             })?;
         Ok(Self {
@@ -218,6 +224,7 @@ mod tests {
                 None,
                 PoseRefine::None,
                 rcp_pose::estimator::default_rotation_range_deg(),
+                1,
                 flag,
             )
             .unwrap();

@@ -119,6 +119,7 @@ impl InProcess {
                 flow_refine_object_search: 0.5,
                 pose_refine: PoseRefine::None,
                 pose_rotation_range_deg: 55.0,
+                pose_search_stride: 1,
                 pose_second_start: None,
                 icp: IcpSettings::default(),
             },

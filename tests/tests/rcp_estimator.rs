@@ -346,6 +346,41 @@ fn a_pose_request_in_metres_far_from_the_origin_is_served_in_the_trained_frame()
     );
 }
 
+/// An operator trading accuracy for latency: `--pose-search-stride 4` shows in the ready line
+/// and serves validation pairs within 2 degrees; a stride outside 1..=8 is refused at start,
+/// naming the flag.
+#[test]
+fn rcpd_serves_poses_with_a_thinned_search_and_refuses_a_stride_out_of_range() {
+    let service = unique_service("pose-stride");
+    let daemon = Daemon::start(&service, &["--workers", "1", "--pose-search-stride", "4"]);
+    assert!(
+        daemon.log_text().contains("search_stride=4"),
+        "ready line without search_stride=4:\n{}",
+        daemon.log_text()
+    );
+    let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
+    for seed in [3_000_001u64, 3_000_002] {
+        let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, seed);
+        let m = pair.transform.expect("simulated pairs know their motion");
+        let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
+        let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
+        let (rot, _) = pose_error(&pose.transform, &truth);
+        assert!(pose.refined && rot < 2.0, "pair {seed}: {rot} deg off");
+    }
+    for bad in ["0", "9"] {
+        let out = std::process::Command::new(bin("rcpd"))
+            .args(["--service", &unique_service("pose-stride-bad")])
+            .args(["--pose-search-stride", bad])
+            .output()
+            .expect("run rcpd");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains("--pose-search-stride"),
+            "stride {bad}: {stderr}"
+        );
+    }
+}
+
 /// Degenerate clouds (every point the same, all points on one line, a flat grid) reach the
 /// networks and both refinements: each request gets a finite answer or a typed refusal, and
 /// the daemon keeps serving a normal request afterwards.
