@@ -242,8 +242,9 @@ pub const PLANE_ICP_ITERATIONS: usize = 30;
 /// 1650 ms; stride 3 without the whole-source alternations 1.10 / 0.0110, 201, 899 ms;
 /// stride 3 1.06 / 0.0108, 201, 1144 ms; stride 4 0.77 / 0.0084, 204, 1017 ms. Stride 4 on
 /// the 350 pairs of the reported (1000000), fresh (11000000) and clean (15000000-15000199)
-/// splits: 333 ok against 338, among them a 39-degree miss and slides of 0.35-0.74 that
-/// stride 1 does not make. Real meshes of seed 0: 40 of 40 either way.
+/// splits: 333 ok against 338 (lost: a 39-degree miss, a 2.9-degree near miss and slides of
+/// 0.13-0.74 that stride 1 does not make; gained: none). Real meshes of seed 0: 40 of 40
+/// either way.
 pub const MAX_SEARCH_STRIDE: usize = 8;
 
 /// Alternations on the whole source after each thinned search ICP
