@@ -107,15 +107,12 @@ impl RcpPoseEstimator {
     /// some accuracy (see [`MAX_SEARCH_STRIDE`]). 1, the default, fits the whole source.
     /// Refused outside 1..=[`MAX_SEARCH_STRIDE`].
     pub fn set_search_stride(&mut self, stride: usize) -> Result<(), PoseError> {
-        if !(1..=MAX_SEARCH_STRIDE).contains(&stride) {
-            return Err(PoseError::Input(format!(
-                "search stride {stride}: give 1 (the whole source) to {MAX_SEARCH_STRIDE}"
-            )));
-        }
+        check_search_stride(stride)?;
         self.search_stride = stride;
         Ok(())
     }
 
+    /// The stride of [`RcpPoseEstimator::set_search_stride`] (1: the whole source).
     pub fn search_stride(&self) -> usize {
         self.search_stride
     }
@@ -232,20 +229,27 @@ fn icp_from(
 /// Alternations of each start of [`refine_with_plane_icp`].
 pub const PLANE_ICP_ITERATIONS: usize = 30;
 
-/// The largest stride of [`refine_with_plane_icp_thinned_from`] (`rcpd --pose-search-stride`).
-/// The search's ICPs are most of a refinement's cost, each mostly nearest-neighbour queries,
-/// so fitting every `stride`-th source point (then [`THINNED_SEARCH_FULL_ITERATIONS`] on the
-/// whole source) cuts the latency. It costs accuracy, measured in session 14 (7 iterations;
-/// Error(R) deg / Error(t), pairs under 2 deg and 0.02, ms per pair of the served row with
-/// the network, one thread; `runs/eval-s14/`). The selection set (seeds 3000000 and
-/// 5000000, 30 pairs each; 7000000, 50; 9000000, 100): stride 1 0.76 / 0.0052, 202 of 210,
-/// 1650 ms; stride 3 without the whole-source alternations 1.10 / 0.0110, 201, 899 ms;
-/// stride 3 1.06 / 0.0108, 201, 1144 ms; stride 4 0.77 / 0.0084, 204, 1017 ms. Stride 4 on
-/// the 350 pairs of the reported (1000000), fresh (11000000) and clean (15000000-15000199)
-/// splits: 333 ok against 338 (lost: a 39-degree miss, a 2.9-degree near miss and slides of
-/// 0.13-0.74 that stride 1 does not make; gained: none). Real meshes of seed 0: 40 of 40
-/// either way.
-pub const MAX_SEARCH_STRIDE: usize = 8;
+/// The largest stride of [`refine_with_plane_icp_thinned_from`] (`rcpd --pose-search-stride`):
+/// the largest measured. The search's ICPs are most of a refinement's cost, each mostly
+/// nearest-neighbour queries, so fitting every `stride`-th source point (then
+/// [`THINNED_SEARCH_FULL_ITERATIONS`] on the whole source) cuts the latency, at some cost in
+/// accuracy. Session 14, selection set (seeds 3000000 and 5000000, 30 pairs each; 7000000, 50;
+/// 9000000, 100; 7 iterations; Error(R) deg / Error(t), pairs under 2 deg and 0.02): stride 1
+/// 0.76 / 0.0052, 202 of 210; stride 3 1.06 / 0.0108, 201; stride 4 0.77 / 0.0084, 204. On
+/// the checks, the refinement's time and rcpd's throughput: the top-level README,
+/// "Registration as served", step 7.
+pub const MAX_SEARCH_STRIDE: usize = 4;
+
+/// Refuses a search stride outside 1..=[`MAX_SEARCH_STRIDE`].
+fn check_search_stride(stride: usize) -> Result<(), PoseError> {
+    if (1..=MAX_SEARCH_STRIDE).contains(&stride) {
+        Ok(())
+    } else {
+        Err(PoseError::Input(format!(
+            "search stride {stride}: give 1 (the whole source) to {MAX_SEARCH_STRIDE}"
+        )))
+    }
+}
 
 /// Alternations on the whole source after each thinned search ICP
 /// ([`refine_with_plane_icp_thinned_from`]): they bring each answer to where a whole fit
@@ -253,7 +257,8 @@ pub const MAX_SEARCH_STRIDE: usize = 8;
 pub const THINNED_SEARCH_FULL_ITERATIONS: usize = 5;
 
 /// The fewest points a thinned source keeps: the stride is lowered for smaller clouds (a
-/// depth camera's views of a far object, 116-1020 points).
+/// depth camera's views of a far object, 116-1020 points), so that a fit still has the
+/// shape's outline; a protocol crop of 1434 points thinned by 4 keeps 359.
 pub const THINNED_SEARCH_MIN_POINTS: usize = 256;
 
 /// Angles (degrees) by which [`refine_with_plane_icp`] also turns its start, about each axis
@@ -508,7 +513,8 @@ pub fn refine_with_plane_icp_from(
 
 /// [`refine_with_plane_icp_from`] whose search ICPs fit every `stride`-th source point first
 /// ([`MAX_SEARCH_STRIDE`], [`THINNED_SEARCH_FULL_ITERATIONS`], [`THINNED_SEARCH_MIN_POINTS`]);
-/// the last fit uses the whole source. Stride 1 is [`refine_with_plane_icp_from`].
+/// the last fit uses the whole source. Stride 1 is [`refine_with_plane_icp_from`]; a stride
+/// outside 1..=[`MAX_SEARCH_STRIDE`] is refused.
 pub fn refine_with_plane_icp_thinned_from(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -516,6 +522,7 @@ pub fn refine_with_plane_icp_thinned_from(
     range_deg: f64,
     stride: usize,
 ) -> Result<RigidTransform, PoseError> {
+    check_search_stride(stride)?;
     let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
     let given: Vec<RigidTransform> = given.iter().map(|g| frame.pose_in(g)).collect();
     let target = rcp_geom::IcpTarget::new(&tgt, true);
@@ -908,7 +915,7 @@ mod tests {
 
     #[test]
     fn a_thinned_search_keeps_small_clouds_whole_and_stride_one_fits_every_point() {
-        // a protocol crop (1434 points), a view of a far object, a small view, a dense cloud
+        // a protocol crop (1434 points), a view of a far object, a small view, and stride 1
         for (len, stride, thinned) in [(1434, 4, 4), (700, 4, 2), (300, 4, 1), (1434, 1, 1)] {
             assert_eq!(
                 Clouds::thinning_stride(len, stride),
@@ -924,16 +931,19 @@ mod tests {
         assert!(Clouds::new(&src, &target, 1).unwrap().thinned.is_none());
         let mut est = RcpPoseEstimator::with_seed(0, &PoseConfig::default()).unwrap();
         assert_eq!(est.search_stride(), 1);
+        let (src4, tgt4) = (&src[..64], &src[..64]);
         for bad in [0, MAX_SEARCH_STRIDE + 1] {
             let err = est.set_search_stride(bad).unwrap_err().to_string();
             assert!(err.contains("search stride"), "{err}");
+            let free = refine_with_plane_icp_thinned_from(src4, tgt4, &[], 55.0, bad);
+            assert!(free.unwrap_err().to_string().contains("search stride"));
         }
         est.set_search_stride(MAX_SEARCH_STRIDE).unwrap();
         assert_eq!(est.search_stride(), MAX_SEARCH_STRIDE);
     }
 
-    /// The thinned search from ICP's pose on a validation pair: stride 1 is the served
-    /// refinement exactly, stride 4 lands within 2 degrees and 0.02 of the truth too.
+    /// The thinned search from ICP's pose on a validation pair fits other points than the
+    /// whole-source search and still lands within 2 degrees and 0.01 of the truth.
     #[test]
     fn a_search_thinned_to_every_fourth_point_still_registers_a_protocol_pair() {
         let pair = generate_pose_pair(ShapeSplit::Validation, 3_000_001);
@@ -943,9 +953,7 @@ mod tests {
             .transform;
         let range = default_rotation_range_deg();
         let whole = refine_with_plane_icp_from(&pair.src, &pair.tgt, &[icp], range).unwrap();
-        let one =
-            refine_with_plane_icp_thinned_from(&pair.src, &pair.tgt, &[icp], range, 1).unwrap();
-        assert_eq!(one, whole);
+        assert_lands_on(&truth, &whole, 2.0);
         let four =
             refine_with_plane_icp_thinned_from(&pair.src, &pair.tgt, &[icp], range, 4).unwrap();
         assert_ne!(four, whole, "the thinned search fits other points");

@@ -103,6 +103,8 @@ pub struct EvalReport {
     pub mean_refined_ms: Option<f64>,
     /// what the refined row ran after the model
     pub refinement: Option<Refinement>,
+    /// the plane refinement's search stride (`--search-stride`; 1 = the whole source)
+    pub search_stride: usize,
     /// `--refine-plane`: the refinement started from ICP's pose
     pub icp_refined: Option<Summary>,
     pub mean_icp_refined_ms: Option<f64>,
@@ -144,8 +146,9 @@ pub enum Refinement {
     /// point-to-point ICP (default parameters) from the model's pose (`--refine-icp`)
     Icp,
     /// trimmed point-to-plane ICP from the model's pose and from ICP's
-    /// ([`crate::estimator::refine_with_plane_icp_from`], what rcpd serves; `--refine-plane`);
-    /// adds a row of the same refinement from ICP's pose alone
+    /// ([`crate::estimator::refine_with_plane_icp_thinned_from`] at the estimator's search
+    /// stride: what rcpd serves, by default with stride 1; `--refine-plane`); adds a row of
+    /// the same refinement from ICP's pose alone
     Plane,
 }
 
@@ -295,6 +298,7 @@ pub fn evaluate_with(
             .is_some()
             .then(|| results.iter().filter_map(|r| r.refined_ms).sum::<f64>() / n),
         refinement: opts.refine,
+        search_stride: est.search_stride(),
         icp_refined: plane.then(|| {
             summarise(
                 &results
@@ -354,12 +358,17 @@ pub fn format_table(r: &EvalReport) -> String {
     out += &row("RCP pose", &r.model, r.mean_model_ms);
     out += &row("ICP (identity start)", &r.icp, r.mean_icp_ms);
     if let (Some(s), Some(ms)) = (&r.refined, r.mean_refined_ms) {
-        let name = if r.refinement == Some(Refinement::Plane) {
-            "RCP pose + trimmed point-to-plane ICP from it and from ICP's pose (served)"
-        } else {
-            "RCP pose + ICP (ICP from the model's pose)"
+        let name = match (r.refinement, r.search_stride) {
+            (Some(Refinement::Plane), 1) => {
+                "RCP pose + trimmed point-to-plane ICP from it and from ICP's pose (served)"
+                    .to_string()
+            }
+            (Some(Refinement::Plane), n) => format!(
+                "RCP pose + trimmed point-to-plane ICP from it and from ICP's pose (served with --pose-search-stride {n})"
+            ),
+            _ => "RCP pose + ICP (ICP from the model's pose)".to_string(),
         };
-        out += &row(name, s, ms);
+        out += &row(&name, s, ms);
     }
     if let (Some(s), Some(ms)) = (&r.icp_refined, r.mean_icp_refined_ms) {
         out += &row(

@@ -80,9 +80,9 @@ struct Args {
     pose_rotation_range: f64,
     /// `--pose-refine plane` runs its search ICPs on every N-th source point first, then 5
     /// alternations on the whole source, and the last fit on the whole source: lower latency
-    /// for some accuracy. Measured (one thread, 2048-point protocol pairs): N = 4 took the
-    /// served pose from 1.65 s to 1.02 s per pair and made 5 more misses in 350 pairs
-    /// (README, "Registration as served"). Default 1: the whole source.
+    /// for some accuracy (N is lowered for clouds under 256 N points). N = 4: the refinement
+    /// 1.16 s -> 0.63 s per pair (criterion, one thread), 5 more misses in 350 validation
+    /// pairs (README, "Registration as served", step 7). Default 1: the whole source.
     #[arg(long, value_name = "N", default_value_t = 1,
           value_parser = clap::value_parser!(u16).range(1..=rcp_pose::estimator::MAX_SEARCH_STRIDE as i64))]
     pose_search_stride: u16,

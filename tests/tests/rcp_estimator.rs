@@ -347,35 +347,64 @@ fn a_pose_request_in_metres_far_from_the_origin_is_served_in_the_trained_frame()
 }
 
 /// An operator trading accuracy for latency: `--pose-search-stride 4` shows in the ready line
-/// and serves validation pairs within 2 degrees; a stride outside 1..=8 is refused at start,
-/// naming the flag.
+/// and reaches the refinement (its poses differ from the default daemon's, and land within 2
+/// degrees too); a stride outside 1..=4 is refused at start, naming the flag.
 #[test]
 fn rcpd_serves_poses_with_a_thinned_search_and_refuses_a_stride_out_of_range() {
-    let service = unique_service("pose-stride");
-    let daemon = Daemon::start(&service, &["--workers", "1", "--pose-search-stride", "4"]);
-    assert!(
-        daemon.log_text().contains("search_stride=4"),
-        "ready line without search_stride=4:\n{}",
-        daemon.log_text()
-    );
-    let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
-    for seed in [3_000_001u64, 3_000_002] {
-        let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, seed);
-        let m = pair.transform.expect("simulated pairs know their motion");
-        let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
-        let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
-        let (rot, _) = pose_error(&pose.transform, &truth);
-        assert!(pose.refined && rot < 2.0, "pair {seed}: {rot} deg off");
+    let poses = |stride: &str| {
+        let service = unique_service(&format!("pose-stride{stride}"));
+        let daemon = Daemon::start(
+            &service,
+            &["--workers", "1", "--pose-search-stride", stride],
+        );
+        assert!(
+            daemon
+                .log_text()
+                .contains(&format!("search_stride={stride}")),
+            "ready line without search_stride={stride}:\n{}",
+            daemon.log_text()
+        );
+        let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
+        [3_000_001u64, 3_000_002].map(|seed| {
+            let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, seed);
+            let m = pair.transform.expect("simulated pairs know their motion");
+            let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
+            let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
+            let (rot, _) = pose_error(&pose.transform, &truth);
+            assert!(
+                pose.refined && rot < 2.0,
+                "stride {stride}, pair {seed}: {rot} deg off"
+            );
+            pose.transform
+        })
+    };
+    let (whole, thinned) = (poses("1"), poses("4"));
+    for (w, t) in whole.iter().zip(&thinned) {
+        assert_ne!(w, t, "stride 4 fits other points than stride 1");
     }
-    for bad in ["0", "9"] {
-        let out = std::process::Command::new(bin("rcpd"))
+    for bad in ["0", "5"] {
+        let mut child = std::process::Command::new(bin("rcpd"))
             .args(["--service", &unique_service("pose-stride-bad")])
             .args(["--pose-search-stride", bad])
-            .output()
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
             .expect("run rcpd");
-        let stderr = String::from_utf8_lossy(&out.stderr);
+        let started = std::time::Instant::now();
+        let status = loop {
+            if let Some(status) = child.try_wait().expect("wait for rcpd") {
+                break status;
+            }
+            if started.elapsed() > Duration::from_secs(20) {
+                child.kill().ok();
+                panic!("rcpd accepted --pose-search-stride {bad} and kept running");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let mut stderr = String::new();
+        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
         assert!(
-            !out.status.success() && stderr.contains("--pose-search-stride"),
+            !status.success() && stderr.contains("--pose-search-stride"),
             "stride {bad}: {stderr}"
         );
     }
