@@ -435,7 +435,7 @@ pub struct EvalPoseArgs {
     #[arg(long)]
     pub rotation_range: Option<f64>,
     /// `--refine-plane` fits every N-th source point in its search first, as
-    /// `rcpd --pose-search-stride` (default 1: the whole source; at most 8)
+    /// `rcpd --pose-search-stride` (default 1: the whole source; at most 4)
     #[arg(long, value_name = "N")]
     pub search_stride: Option<usize>,
     /// Diagnostic: replace the model's Kabsch confidences by the true overlap of each source
