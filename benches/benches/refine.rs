@@ -11,7 +11,10 @@
 //!   the first search settles), and from the identity on a training pair whose first answer is
 //!   doubted, so the second search runs too (`plane-doubted`); both again with the search's
 //!   ICPs on every fourth source point (`rcpd --pose-search-stride 4`: `plane-stride4`,
-//!   `plane-doubted-stride4`).
+//!   `plane-doubted-stride4`). `plane-served` and `plane-doubted` run the whole search,
+//!   as `rcpd --pose-early-accept false` does; on validation pair 3000002, whose two starts
+//!   agree, `plane-agreed` is what rcpd serves by default (the two starts refined, and no
+//!   search) and `plane-agreed-full` the whole search from the same starts.
 //!
 //! `RAYON_NUM_THREADS=1 cargo bench -p rcp-benches --bench refine` (one thread: one rcpd worker)
 
@@ -24,7 +27,8 @@ use rcp_geom::{PatchRefineParams, refine_flow_by_patches};
 use rcp_model::RcpFlowEstimator;
 use rcp_pose::RcpPoseEstimator;
 use rcp_pose::estimator::{
-    default_rotation_range_deg, refine_with_plane_icp_from, refine_with_plane_icp_thinned_from,
+    SearchOptions, default_rotation_range_deg, refine_with_plane_icp_from,
+    refine_with_plane_icp_searched_from, refine_with_plane_icp_thinned_from,
 };
 use rcp_sim::{SceneKind, ShapeSplit, generate_flow_sample, generate_pose_pair, sample_points};
 
@@ -89,14 +93,17 @@ fn flow(c: &mut Criterion) {
 fn pose(c: &mut Criterion) {
     let net = RcpPoseEstimator::from_safetensors(&weights("rcp-pose.safetensors"))
         .expect("the shipped pose weights");
+    // the network's 7-iteration pose and ICP's, the starts rcpd refines
+    let starts_of = |src: &[[f32; 3]], tgt: &[[f32; 3]]| {
+        [
+            net.pose(src, tgt, 7).expect("the network's pose"),
+            icp(src, tgt, &IcpParams::default())
+                .expect("ICP's pose")
+                .transform,
+        ]
+    };
     let pair = generate_pose_pair(ShapeSplit::Validation, 1_000_000);
-    let starts = [
-        net.pose(&pair.src, &pair.tgt, 7)
-            .expect("the network's pose"),
-        icp(&pair.src, &pair.tgt, &IcpParams::default())
-            .expect("ICP's pose")
-            .transform,
-    ];
+    let starts = starts_of(&pair.src, &pair.tgt);
     let mut g = c.benchmark_group("refine/pose");
     g.sample_size(20);
     let range = default_rotation_range_deg();
@@ -141,6 +148,26 @@ fn pose(c: &mut Criterion) {
             ))
         })
     });
+    // `rcpd --pose-early-accept`: a pair whose two starts agree, answered without the search
+    // (the default) and with it
+    let agreeing = generate_pose_pair(ShapeSplit::Validation, 3_000_002);
+    let agreeing_starts = starts_of(&agreeing.src, &agreeing.tgt);
+    for (name, search) in [
+        ("plane-agreed/2048", SearchOptions::SERVED),
+        ("plane-agreed-full/2048", SearchOptions::FULL),
+    ] {
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                black_box(refine_with_plane_icp_searched_from(
+                    &agreeing.src,
+                    &agreeing.tgt,
+                    &agreeing_starts,
+                    range,
+                    search,
+                ))
+            })
+        });
+    }
     g.finish();
 }
 

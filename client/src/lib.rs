@@ -175,6 +175,9 @@ pub struct Pose {
     pub iterations: u32,
     /// The daemon refined the estimator's first answer.
     pub refined: bool,
+    /// The pose's two independent starts agreed after refinement, so the daemon answered
+    /// without its wider search ([`rcp_proto::response_flags::STARTS_AGREED`]).
+    pub starts_agreed: bool,
     pub timings: StageTimings,
     pub round_trip: Duration,
     pub request_id: u64,
@@ -409,6 +412,7 @@ impl Client {
             residual: (h.residual >= 0.0).then_some(h.residual),
             iterations: h.iterations,
             refined: h.refined(),
+            starts_agreed: h.starts_agreed(),
             timings: h.timings,
             round_trip: reply.round_trip,
             request_id: h.request_id,

@@ -7,7 +7,7 @@
 //! pose (network + `pose_refined_by_plane_icp`), means and medians; with `ORACLE=1` also, for
 //! pairs over 5 degrees, the ranking cost of the served pose and of trimmed ICP from the truth.
 //! cargo build --release -p rcp-pose --example pose_meshes;
-//! target/release/examples/pose_meshes MESH_DIR [COUNT] [SEED] [ITERATIONS] [SEARCH_STRIDE]
+//! target/release/examples/pose_meshes MESH_DIR [COUNT] [SEED] [ITERATIONS] [SEARCH_STRIDE] [EARLY_ACCEPT]
 use rcp_pose::estimator::RcpPoseEstimator;
 use rcp_pose::metrics::{PairErrors, pair_errors};
 use rcp_sim::{MeshLibrary, ShapeSplit, SimConfig, generate_pose_detail};
@@ -39,7 +39,9 @@ fn summary(errors: &[PairErrors]) -> String {
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let Some(dir) = args.get(1) else {
-        anyhow::bail!("usage: pose_meshes MESH_DIR [COUNT] [SEED] [ITERATIONS] [SEARCH_STRIDE]");
+        anyhow::bail!(
+            "usage: pose_meshes MESH_DIR [COUNT] [SEED] [ITERATIONS] [SEARCH_STRIDE] [EARLY_ACCEPT]"
+        );
     };
     let count: u64 = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(30);
     let seed: u64 = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(0);
@@ -55,6 +57,10 @@ fn main() -> anyhow::Result<()> {
     // `rcpd --pose-search-stride`
     if let Some(stride) = args.get(5) {
         est.set_search_stride(stride.parse()?)?;
+    }
+    // `rcpd --pose-early-accept`
+    if let Some(on) = args.get(6) {
+        est.set_early_accept(on.parse()?);
     }
     let (mut network, mut icp, mut served) = (Vec::new(), Vec::new(), Vec::new());
     for s in seed..seed + count {

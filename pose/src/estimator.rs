@@ -20,8 +20,8 @@ pub struct RcpPoseEstimator {
     mode: Mode,
     /// Per-axis rotation range of [`RcpPoseEstimator::pose_refined_by_plane_icp`]'s answers.
     rotation_range_deg: f64,
-    /// [`RcpPoseEstimator::set_search_stride`].
-    search_stride: usize,
+    /// [`RcpPoseEstimator::set_search_stride`] and [`RcpPoseEstimator::set_early_accept`].
+    search: SearchOptions,
 }
 
 impl RcpPoseEstimator {
@@ -32,7 +32,7 @@ impl RcpPoseEstimator {
             net: RcpPoseNet::new(vb, &w.config)?,
             mode: w.config.inference_mode(),
             rotation_range_deg: default_rotation_range_deg(),
-            search_stride: 1,
+            search: SearchOptions::SERVED,
         })
     }
 
@@ -49,7 +49,7 @@ impl RcpPoseEstimator {
             net: RcpPoseNet::new(vb, cfg)?,
             mode: cfg.inference_mode(),
             rotation_range_deg: default_rotation_range_deg(),
-            search_stride: 1,
+            search: SearchOptions::SERVED,
         })
     }
 
@@ -108,13 +108,24 @@ impl RcpPoseEstimator {
     /// Refused outside 1..=[`MAX_SEARCH_STRIDE`].
     pub fn set_search_stride(&mut self, stride: usize) -> Result<(), PoseError> {
         check_search_stride(stride)?;
-        self.search_stride = stride;
+        self.search.stride = stride;
         Ok(())
     }
 
     /// The stride of [`RcpPoseEstimator::set_search_stride`] (1: the whole source).
     pub fn search_stride(&self) -> usize {
-        self.search_stride
+        self.search.stride
+    }
+
+    /// Whether [`RcpPoseEstimator::pose_refined_by_plane_icp`] answers without its search when
+    /// the network's start and ICP's agree ([`SearchOptions::early_accept`], on by default).
+    pub fn set_early_accept(&mut self, on: bool) {
+        self.search.early_accept = on;
+    }
+
+    /// How [`RcpPoseEstimator::pose_refined_by_plane_icp`] searches.
+    pub fn search_options(&self) -> SearchOptions {
+        self.search
     }
 
     /// The motion mapping `src` onto `tgt` after `iterations` iterations (0 = initial pose).
@@ -260,6 +271,88 @@ pub const THINNED_SEARCH_FULL_ITERATIONS: usize = 5;
 /// depth camera's views of a far object, 116-1020 points), so that a fit still has the
 /// shape's outline; a protocol crop of 1434 points thinned by 4 keeps 359.
 pub const THINNED_SEARCH_MIN_POINTS: usize = 256;
+
+/// How far apart (degrees) the answers of the first two starts may turn for the refinement to
+/// accept them without its search ([`SearchOptions::early_accept`]).
+/// The network's pose and ICP's from identity fall into different wrong basins when they fail,
+/// so two answers that agree are the search's answer: session 15, selection set (seeds
+/// 3000000 and 5000000, 30 pairs each; 7000000, 50; 9000000, 100; 7 iterations; Error(R) deg
+/// / Error(t), pairs under 2 deg and 0.02), served 0.758 / 0.0052, 202 of 210; with this
+/// gate 0.757 / 0.0051, 203, 91 pairs (43 %) answered without the search. 1 deg and 0.01
+/// accepted 46 %, 0.2 deg and 0.002 42 %, with the same figures. Two starts without the
+/// network (ICP's and the centroids put together) agree less often (31 %) and once on a
+/// symmetric pose 38 deg off. `pose/examples/pose_gate.rs`, `runs/eval-s15/gate/`.
+pub const AGREEMENT_DEG: f64 = 0.5;
+
+/// How much more than the agreed answer (a share of its trimmed cost) the probe of
+/// [`SearchOptions::early_accept`] must cost when it lands elsewhere. Shapes near a symmetry
+/// let the network's pose and ICP's settle together on a pose 30-45 deg off whose cost is
+/// within 1 % of a third start's answer elsewhere, while the search finds a pose 8-15 %
+/// cheaper: session 15, clean split 15000000-15000199 and split 17000000-17000199, two
+/// agreeing starts alone accepted three such poses (15000112, 15000127, 17000092) of 400.
+/// `runs/eval-s15/gate/gate2.py --probe M` replays it.
+pub const PROBE_MARGIN: f32 = 0.1;
+
+/// How far apart the translations of the first two starts' answers may lie for
+/// [`SearchOptions::early_accept`] (with [`AGREEMENT_DEG`]).
+pub const AGREEMENT_DISTANCE: f64 = 0.005;
+
+/// How the plane refinement searches ([`refine_with_plane_icp_searched_from`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SearchOptions {
+    /// The search ICPs fit every `stride`-th source point first ([`MAX_SEARCH_STRIDE`]); 1
+    /// fits the whole source.
+    pub stride: usize,
+    /// When the first two starts, each refined as the search refines it and fitted once more
+    /// over the nearest [`POLISH_KEEP`] share, agree ([`AGREEMENT_DEG`],
+    /// [`AGREEMENT_DISTANCE`]), lie within the rotation range and keep the one cut
+    /// ([`CUT_DOUBT`]), the lower-cost one is the answer and the search does not run.
+    pub early_accept: bool,
+}
+
+impl SearchOptions {
+    /// What rcpd serves by default: the whole source, two agreeing starts accepted.
+    pub const SERVED: Self = Self {
+        stride: 1,
+        early_accept: true,
+    };
+
+    /// The whole search, always, on the whole source.
+    pub const FULL: Self = Self {
+        stride: 1,
+        early_accept: false,
+    };
+}
+
+/// Which part of the plane refinement gave its answer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SearchPath {
+    /// The first two starts agreed ([`SearchOptions::early_accept`]); no search ran.
+    Agreed,
+    /// The first search's answer kept the cut ([`CUT_DOUBT`]).
+    Searched,
+    /// The first search's answer was doubted and the second search ran (its answer kept only
+    /// when it keeps the cut).
+    SearchedAgain,
+}
+
+/// A plane refinement's answer and how it was reached.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Refined {
+    pub pose: RigidTransform,
+    pub path: SearchPath,
+}
+
+impl Refined {
+    /// The answer found in `frame`, mapped back to the caller's coordinates.
+    fn out_of(self, frame: &InputFrame) -> Self {
+        Self {
+            pose: frame.pose_out(&self.pose),
+            ..self
+        }
+    }
+}
 
 /// Angles (degrees) by which [`refine_with_plane_icp`] also turns its start, about each axis
 /// through the source's centroid, both ways. Measured on 30 selection pairs (seed 3000000,
@@ -522,38 +615,125 @@ pub fn refine_with_plane_icp_thinned_from(
     range_deg: f64,
     stride: usize,
 ) -> Result<RigidTransform, PoseError> {
-    check_search_stride(stride)?;
+    let search = SearchOptions {
+        stride,
+        ..SearchOptions::FULL
+    };
+    Ok(refine_with_plane_icp_searched_from(src, tgt, given, range_deg, search)?.pose)
+}
+
+/// [`refine_with_plane_icp_from`] as `search` says ([`SearchOptions`]: the stride of the
+/// search ICPs, and whether two agreeing starts are accepted without the search), with the
+/// part of the refinement that answered. A stride outside 1..=[`MAX_SEARCH_STRIDE`] is
+/// refused.
+pub fn refine_with_plane_icp_searched_from(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    given: &[RigidTransform],
+    range_deg: f64,
+    search: SearchOptions,
+) -> Result<Refined, PoseError> {
+    check_search_stride(search.stride)?;
     let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
     let given: Vec<RigidTransform> = given.iter().map(|g| frame.pose_in(g)).collect();
     let target = rcp_geom::IcpTarget::new(&tgt, true);
-    let pose = refine_onto(&src, &target, &given, range_deg, stride)?;
-    Ok(frame.pose_out(&pose))
+    Ok(refine_onto(&src, &target, &given, range_deg, search)?.out_of(&frame))
 }
 
-/// [`refine_with_plane_icp_from`] onto an indexed target (with normals).
+/// [`refine_with_plane_icp_searched_from`] onto an indexed target (with normals).
 fn refine_onto(
     src: &[[f32; 3]],
     target: &rcp_geom::IcpTarget,
     given: &[RigidTransform],
     range_deg: f64,
-    stride: usize,
-) -> Result<RigidTransform, PoseError> {
-    let clouds = Clouds::new(src, target, stride)?;
-    let hulls = clouds.hulls(visibility::hull_directions());
-    let first = first_search(&clouds, &hulls, given, range_deg)?;
+    search: SearchOptions,
+) -> Result<Refined, PoseError> {
+    let clouds = Clouds::new(src, target, search.stride)?;
+    // the gate's answers, and the search's first candidates when it runs
+    let given_refined = clouds.refine_all(given);
     let check = clouds.check_hulls();
+    if search.early_accept
+        && let Some(pose) = agreed_answer(&clouds, &check, &given_refined, range_deg)
+    {
+        return Ok(Refined {
+            pose,
+            path: SearchPath::Agreed,
+        });
+    }
+    let hulls = clouds.hulls(visibility::hull_directions());
+    let first = first_search(&clouds, &hulls, given, given_refined, range_deg)?;
     if check.uncut(&first.answer) <= CUT_DOUBT {
-        return Ok(first.answer);
+        return Ok(Refined {
+            pose: first.answer,
+            path: SearchPath::Searched,
+        });
     }
     // Clouds not cut by one plane each (a range sensor's views) leave even the true pose over
     // the doubt, and the cut cost then misleads: only an answer that keeps the one cut
     // replaces the first search's.
     let second = second_search(&clouds, &hulls, &first, range_deg);
-    Ok(if check.uncut(&second) <= CUT_DOUBT {
-        second
-    } else {
-        first.answer
+    Ok(Refined {
+        pose: if check.uncut(&second) <= CUT_DOUBT {
+            second
+        } else {
+            first.answer
+        },
+        path: SearchPath::SearchedAgain,
     })
+}
+
+/// The answer of the first two of `refined` (starts refined by [`Clouds::refine`]) when they
+/// agree ([`SearchOptions::early_accept`]): each polished ([`Clouds::polish`]), both within
+/// [`AGREEMENT_DEG`] and [`AGREEMENT_DISTANCE`] of each other, within `range_deg` and keeping
+/// the one cut (`check`, [`CUT_DOUBT`]); and the probe, identity with the centroids put
+/// together refined and polished alike, either lands with the first start's answer or costs
+/// more than [`PROBE_MARGIN`] over theirs. The one of the lower trimmed cost is the answer;
+/// None otherwise. The probe runs only for starts that agree, so a pair that goes on to the
+/// search pays two polishes more than the search itself.
+fn agreed_answer(
+    clouds: &Clouds,
+    check: &visibility::Hulls,
+    refined: &[(RigidTransform, f32)],
+    range_deg: f64,
+) -> Option<RigidTransform> {
+    let [(first, _), (second, _), ..] = refined else {
+        return None;
+    };
+    let (first, second) = rayon::join(|| clouds.polish(first), || clouds.polish(second));
+    let kept = |t: &RigidTransform| within_range(t, range_deg) && check.uncut(t) <= CUT_DOUBT;
+    if !(together(&first, &second) && kept(&first) && kept(&second)) {
+        return None;
+    }
+    let probe = clouds.polish(
+        &clouds
+            .refine(&centroids_start(clouds), crate::net::ALIGNMENT_KEEP)
+            .0,
+    );
+    let (first_cost, second_cost) = (clouds.cost(&first), clouds.cost(&second));
+    let (answer, cost) = if second_cost < first_cost {
+        (second, second_cost)
+    } else {
+        (first, first_cost)
+    };
+    // a probe of NaN cost (degenerate clouds) vetoes nothing; NaN poses never agree
+    let probe_elsewhere_as_cheap =
+        !together(&first, &probe) && clouds.cost(&probe) <= (1.0 + PROBE_MARGIN) * cost;
+    (!probe_elsewhere_as_cheap).then_some(answer)
+}
+
+/// Whether two answers lie within [`AGREEMENT_DEG`] and [`AGREEMENT_DISTANCE`] of each other.
+fn together(a: &RigidTransform, b: &RigidTransform) -> bool {
+    let apart = a.inverse().compose(b);
+    apart.angle_degrees() <= AGREEMENT_DEG && apart.translation.norm() <= AGREEMENT_DISTANCE
+}
+
+/// Identity with the source's centroid put on the target's: the probe of [`agreed_answer`],
+/// and the identity cell of the first search's [`PROTOCOL_GRID_DEG`] starts.
+fn centroids_start(clouds: &Clouds) -> RigidTransform {
+    RigidTransform::new(
+        UnitQuaternion::identity(),
+        mean_point(clouds.target.points) - mean_point(clouds.src),
+    )
 }
 
 /// Both clouds of a refinement, indexed, and the source the search's ICPs fit first.
@@ -610,6 +790,27 @@ impl<'a> Clouds<'a> {
         )
     }
 
+    /// The last fit of an answer: [`PLANE_ICP_ITERATIONS`] alternations over the nearest
+    /// [`POLISH_KEEP`] share of the whole source.
+    fn polish(&self, t: &RigidTransform) -> RigidTransform {
+        rcp_geom::trimmed_icp(self.src, self.target, *t, PLANE_ICP_ITERATIONS, POLISH_KEEP)
+    }
+
+    /// A search ICP from `start` ([`Clouds::search_icp`]) and its trimmed cost.
+    fn refine(&self, start: &RigidTransform, keep: f64) -> (RigidTransform, f32) {
+        let r = self.search_icp(*start, keep);
+        (r, self.cost(&r))
+    }
+
+    /// Every start refined as the search refines it ([`Clouds::refine`] with the search's
+    /// [`crate::net::ALIGNMENT_KEEP`]).
+    fn refine_all(&self, starts: &[RigidTransform]) -> Vec<(RigidTransform, f32)> {
+        starts
+            .par_iter()
+            .map(|s| self.refine(s, crate::net::ALIGNMENT_KEEP))
+            .collect()
+    }
+
     /// Both clouds' hulls along `directions`.
     fn hulls(&self, directions: &'static [Vector3<f32>]) -> visibility::Hulls<'_> {
         visibility::Hulls::new(
@@ -646,11 +847,13 @@ struct FirstSearch {
 /// The search of [`refine_with_plane_icp_from`] before any doubt: the given starts, their
 /// [`RESTART_ANGLES_DEG`] turns and the [`PROTOCOL_GRID_DEG`] rotations refined, then the
 /// [`SLIDE_GRID`] shifts of the best and the [`NETWORK_SHIFTS`] of the first start, ranked
-/// by the trimmed cost and settled ([`settle`]).
+/// by the trimmed cost and settled ([`settle`]). `given_refined`: the given starts already
+/// refined ([`Clouds::refine`]).
 fn first_search(
     clouds: &Clouds,
     hulls: &visibility::Hulls,
     given: &[RigidTransform],
+    given_refined: Vec<(RigidTransform, f32)>,
     range_deg: f64,
 ) -> Result<FirstSearch, PoseError> {
     let Some(start) = given.first() else {
@@ -665,7 +868,7 @@ fn first_search(
     let turned = |g: &RigidTransform, turn: UnitQuaternion<f64>| {
         g.compose(&RigidTransform::new(turn, centroid - turn * centroid))
     };
-    let mut starts = given.to_vec();
+    let mut starts = Vec::new();
     // the protocol's range of rotations, whatever the network's pose, with the centroids put
     // together
     let target_centroid = mean_point(target.points);
@@ -689,11 +892,9 @@ fn first_search(
             }
         }
     }
-    let refine = |s: &RigidTransform| {
-        let r = clouds.search_icp(*s, keep);
-        (r, clouds.cost(&r))
-    };
+    let refine = |s: &RigidTransform| clouds.refine(s, keep);
     let mut candidates = vec![(*start, clouds.cost(start))];
+    candidates.extend(given_refined);
     candidates.par_extend(starts.par_iter().map(refine));
     let best = lowest_cost_in_range(&candidates, range_deg).expect("the start is a candidate");
     let mut slides = rcp_geom::best_shifts(src, target, &candidates[best].0, &SLIDE_GRID, keep);
@@ -792,13 +993,7 @@ fn settle(
         .iter()
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .expect("the best is near itself");
-    let polished = rcp_geom::trimmed_icp(
-        clouds.src,
-        clouds.target,
-        best.0,
-        PLANE_ICP_ITERATIONS,
-        POLISH_KEEP,
-    );
+    let polished = clouds.polish(&best.0);
     if within_range(&best.0, range_deg) && !within_range(&polished, range_deg) {
         best.0
     } else {
@@ -822,6 +1017,19 @@ impl RcpPoseEstimator {
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<RigidTransform, PoseError> {
+        Ok(self
+            .pose_refined_by_plane_icp_explained(src, tgt, iterations)?
+            .pose)
+    }
+
+    /// [`RcpPoseEstimator::pose_refined_by_plane_icp`] with the part of the refinement that
+    /// answered ([`SearchPath`]).
+    pub fn pose_refined_by_plane_icp_explained(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+    ) -> Result<Refined, PoseError> {
         let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
         let network = self.pose_in_frame(&src, &tgt, iterations)?;
         // one index of the target serves ICP and the refinement
@@ -832,14 +1040,8 @@ impl RcpPoseEstimator {
         if let Ok(r) = icp {
             starts.push(r.transform);
         }
-        let pose = refine_onto(
-            &src,
-            &target,
-            &starts,
-            self.rotation_range_deg,
-            self.search_stride,
-        )?;
-        Ok(frame.pose_out(&pose))
+        let refined = refine_onto(&src, &target, &starts, self.rotation_range_deg, self.search)?;
+        Ok(refined.out_of(&frame))
     }
 
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_icp`], both in the pair's frame.
@@ -940,6 +1142,96 @@ mod tests {
         }
         est.set_search_stride(MAX_SEARCH_STRIDE).unwrap();
         assert_eq!(est.search_stride(), MAX_SEARCH_STRIDE);
+    }
+
+    /// Two starts that settle in one basin answer without the search; starts that settle
+    /// apart, or a single start, leave the search's answer as it was, bit for bit.
+    #[test]
+    fn agreeing_starts_answer_without_the_search_and_others_leave_the_search_as_it_was() {
+        let pair = generate_pose_pair(ShapeSplit::Validation, 3_000_002);
+        let truth = crate::train::transform_of(&pair).unwrap();
+        let icp = rcp_geom::icp(&pair.src, &pair.tgt, &rcp_geom::IcpParams::default())
+            .unwrap()
+            .transform;
+        let turn = |deg: f64| {
+            let r = UnitQuaternion::from_scaled_axis(Vector3::x() * deg.to_radians());
+            RigidTransform::new(r, Vector3::zeros()).compose(&icp)
+        };
+        let range = default_rotation_range_deg();
+        let refine = |starts: &[RigidTransform], search| {
+            refine_with_plane_icp_searched_from(&pair.src, &pair.tgt, starts, range, search)
+                .unwrap()
+        };
+        // ICP's pose and the same turned by 3 degrees settle together
+        let near = [icp, turn(3.0)];
+        let agreed = refine(&near, SearchOptions::SERVED);
+        assert_eq!(agreed.path, SearchPath::Agreed);
+        assert_lands_on(&truth, &agreed.pose, 2.0);
+        let searched = refine(&near, SearchOptions::FULL);
+        assert_eq!(searched.path, SearchPath::Searched);
+        assert_lands_on(&truth, &searched.pose, 2.0);
+        // turned by 90 degrees, the second start settles elsewhere: the search decides, and
+        // its answer is the whole search's
+        let apart = [icp, turn(90.0)];
+        let gated = refine(&apart, SearchOptions::SERVED);
+        assert_ne!(gated.path, SearchPath::Agreed);
+        assert_eq!(gated, refine(&apart, SearchOptions::FULL));
+        let single = refine(&near[..1], SearchOptions::SERVED);
+        assert_ne!(single.path, SearchPath::Agreed);
+        assert_eq!(single, refine(&near[..1], SearchOptions::FULL));
+    }
+
+    /// Validation pair 15000112, near a symmetry: the network's pose and ICP's settle together
+    /// 43 degrees off, with the cut kept; the probe settles elsewhere at about their cost, so
+    /// the search runs and finds the true pose.
+    #[test]
+    fn two_starts_agreeing_on_a_symmetric_pose_are_overruled_by_the_probe() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../weights/rcp-pose.safetensors"
+        );
+        let est = RcpPoseEstimator::from_safetensors(Path::new(path)).unwrap();
+        let pair = generate_pose_pair(ShapeSplit::Validation, 15_000_112);
+        let truth = crate::train::transform_of(&pair).unwrap();
+        let icp = rcp_geom::icp(&pair.src, &pair.tgt, &rcp_geom::IcpParams::default())
+            .unwrap()
+            .transform;
+        let starts = [est.pose(&pair.src, &pair.tgt, 7).unwrap(), icp];
+        // the case: both starts, refined and polished, agree on a pose far off that keeps the cut
+        let target = rcp_geom::IcpTarget::new(&pair.tgt, true);
+        let clouds = Clouds::new(&pair.src, &target, 1).unwrap();
+        let check = clouds.check_hulls();
+        let range = default_rotation_range_deg();
+        let settled: Vec<RigidTransform> = clouds
+            .refine_all(&starts)
+            .iter()
+            .map(|(t, _)| clouds.polish(t))
+            .collect();
+        assert!(together(&settled[0], &settled[1]));
+        for t in &settled {
+            assert!(within_range(t, range) && check.uncut(t) <= CUT_DOUBT);
+            let off = truth.inverse().compose(t).angle_degrees();
+            assert!(
+                off > 30.0,
+                "the case needs starts agreeing off the truth: {off} deg"
+            );
+        }
+        // the probe lands elsewhere, at most PROBE_MARGIN over their cost
+        let keep = crate::net::ALIGNMENT_KEEP;
+        let probe = clouds.polish(&clouds.refine(&centroids_start(&clouds), keep).0);
+        assert!(!together(&settled[0], &probe));
+        let cost = clouds.cost(&settled[0]).min(clouds.cost(&settled[1]));
+        assert!(clouds.cost(&probe) <= (1.0 + PROBE_MARGIN) * cost);
+        let served = refine_with_plane_icp_searched_from(
+            &pair.src,
+            &pair.tgt,
+            &starts,
+            range,
+            SearchOptions::SERVED,
+        )
+        .unwrap();
+        assert_ne!(served.path, SearchPath::Agreed);
+        assert_lands_on(&truth, &served.pose, 2.0);
     }
 
     /// The thinned search from ICP's pose on a validation pair fits other points than the
@@ -1141,7 +1433,8 @@ mod tests {
         let clouds = Clouds::new(&pair.src, &target, 1).unwrap();
         let hulls = clouds.hulls(visibility::hull_directions());
         let range = default_rotation_range_deg();
-        let first = first_search(&clouds, &hulls, &[icp], range).unwrap();
+        let first =
+            first_search(&clouds, &hulls, &[icp], clouds.refine_all(&[icp]), range).unwrap();
         assert!(clouds.check_hulls().uncut(&first.answer) > CUT_DOUBT);
         let second = second_search(&clouds, &hulls, &first, range);
         assert!(clouds.check_hulls().uncut(&second) > CUT_DOUBT);
@@ -1163,7 +1456,14 @@ mod tests {
         let range = default_rotation_range_deg();
         let hulls = clouds.hulls(visibility::hull_directions());
         let identity = [RigidTransform::identity()];
-        let first = first_search(&clouds, &hulls, &identity, range).unwrap();
+        let first = first_search(
+            &clouds,
+            &hulls,
+            &identity,
+            clouds.refine_all(&identity),
+            range,
+        )
+        .unwrap();
         let slid = truth.inverse().compose(&first.answer).translation.norm();
         assert!(slid > 0.1, "the case needs the second search: {slid} off");
         let doubt = clouds.check_hulls().uncut(&first.answer);

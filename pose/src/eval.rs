@@ -1,7 +1,7 @@
 //! Evaluation of the pose network against rigid ICP from identity, on pair folders or on
 //! simulated validation pairs: MAE(R), MAE(t), Error(R), Error(t) (see [`crate::metrics`]).
 
-use crate::estimator::RcpPoseEstimator;
+use crate::estimator::{RcpPoseEstimator, SearchPath};
 use crate::metrics::{PairErrors, Summary, pair_errors, summarise};
 use crate::pictures::draw_pair;
 use crate::train::transform_of;
@@ -75,6 +75,9 @@ pub struct PairResult {
     /// the model's pose refined by ICP (`--refine-icp`), and the time of model + ICP
     pub refined: Option<PairErrors>,
     pub refined_ms: Option<f64>,
+    /// with `--refine-plane`: the part of the refinement that answered (the two starts
+    /// agreed, the search, or the search run again)
+    pub refined_path: Option<SearchPath>,
     /// with `--refine-plane`: the same refinement started from ICP's pose instead (what the
     /// network contributes), and the time of ICP + refinement
     pub icp_refined: Option<PairErrors>,
@@ -105,6 +108,11 @@ pub struct EvalReport {
     pub refinement: Option<Refinement>,
     /// the plane refinement's search stride (`--search-stride`; 1 = the whole source)
     pub search_stride: usize,
+    /// whether the plane refinement accepted two agreeing starts without its search
+    /// (`--early-accept`)
+    pub early_accept: bool,
+    /// with `--refine-plane`: how many pairs the two agreeing starts answered
+    pub agreed_pairs: Option<usize>,
     /// `--refine-plane`: the refinement started from ICP's pose
     pub icp_refined: Option<Summary>,
     pub mean_icp_refined_ms: Option<f64>,
@@ -222,22 +230,25 @@ pub fn evaluate_with(
         let refined = match opts.refine {
             Some(how) => {
                 let t = Instant::now();
-                let r = match how {
-                    Refinement::Plane => crate::estimator::refine_with_plane_icp_thinned_from(
+                let (r, path) = match how {
+                    Refinement::Plane => crate::estimator::refine_with_plane_icp_searched_from(
                         &pair.src,
                         &pair.tgt,
                         &[pred, served_icp],
                         est.rotation_range_deg(),
-                        est.search_stride(),
-                    ),
+                        est.search_options(),
+                    )
+                    .map(|r| (r.pose, Some(r.path))),
                     Refinement::Icp => {
                         crate::estimator::refine_with_icp(&pair.src, &pair.tgt, &pred)
+                            .map(|r| (r, None))
                     }
                 }
                 .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
                 Some((
                     pair_errors(&r, &truth),
                     model_ms + t.elapsed().as_secs_f64() * 1e3,
+                    path,
                 ))
             }
             None => None,
@@ -270,6 +281,7 @@ pub fn evaluate_with(
             icp_ms,
             refined: refined.map(|r| r.0),
             refined_ms: refined.map(|r| r.1),
+            refined_path: refined.and_then(|r| r.2),
             icp_refined: icp_refined.map(|r| r.0),
             icp_refined_ms: icp_refined.map(|r| r.1),
             model_pose: matrix_rows(&pred),
@@ -299,6 +311,13 @@ pub fn evaluate_with(
             .then(|| results.iter().filter_map(|r| r.refined_ms).sum::<f64>() / n),
         refinement: opts.refine,
         search_stride: est.search_stride(),
+        early_accept: est.search_options().early_accept,
+        agreed_pairs: plane.then(|| {
+            results
+                .iter()
+                .filter(|r| r.refined_path == Some(SearchPath::Agreed))
+                .count()
+        }),
         icp_refined: plane.then(|| {
             summarise(
                 &results
@@ -358,14 +377,31 @@ pub fn format_table(r: &EvalReport) -> String {
     out += &row("RCP pose", &r.model, r.mean_model_ms);
     out += &row("ICP (identity start)", &r.icp, r.mean_icp_ms);
     if let (Some(s), Some(ms)) = (&r.refined, r.mean_refined_ms) {
-        let name = match (r.refinement, r.search_stride) {
-            (Some(Refinement::Plane), 1) => {
-                "RCP pose + trimmed point-to-plane ICP from it and from ICP's pose (served)"
-                    .to_string()
+        let name = match r.refinement {
+            Some(Refinement::Plane) => {
+                let mut how = Vec::new();
+                if r.search_stride > 1 {
+                    how.push(format!("--pose-search-stride {}", r.search_stride));
+                }
+                if !r.early_accept {
+                    how.push("--pose-early-accept false".to_string());
+                }
+                let agreed = match (r.early_accept, r.agreed_pairs) {
+                    (true, Some(n)) => format!(
+                        "; {n} of {} pairs answered by the two starts' agreement",
+                        r.model.pairs
+                    ),
+                    _ => String::new(),
+                };
+                format!(
+                    "RCP pose + trimmed point-to-plane ICP from it and from ICP's pose (served{}{agreed})",
+                    if how.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" with {}", how.join(" "))
+                    },
+                )
             }
-            (Some(Refinement::Plane), n) => format!(
-                "RCP pose + trimmed point-to-plane ICP from it and from ICP's pose (served with --pose-search-stride {n})"
-            ),
             _ => "RCP pose + ICP (ICP from the model's pose)".to_string(),
         };
         out += &row(&name, s, ms);
@@ -438,6 +474,10 @@ pub struct EvalPoseArgs {
     /// `rcpd --pose-search-stride` (default 1: the whole source; at most 4)
     #[arg(long, value_name = "N")]
     pub search_stride: Option<usize>,
+    /// `--refine-plane` answers without its search when the network's start and ICP's agree,
+    /// as `rcpd --pose-early-accept` (default true)
+    #[arg(long, value_name = "BOOL")]
+    pub early_accept: Option<bool>,
     /// Diagnostic: replace the model's Kabsch confidences by the true overlap of each source
     /// point (needs the pairs' transforms); measures what better confidences would give
     #[arg(long)]
@@ -500,6 +540,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     if let Some(n) = args.search_stride {
         est.set_search_stride(n)?;
+    }
+    if let Some(on) = args.early_accept {
+        est.set_early_accept(on);
     }
     if let Some(on) = args.point_to_plane {
         est.set_point_to_plane(on);
@@ -644,13 +687,16 @@ mod tests {
             let (model, icp) = (pose_of(&p.model_pose), pose_of(&p.icp_pose));
             let truth = transform_of(pair).unwrap();
             let range = est.rotation_range_deg();
-            let both = crate::estimator::refine_with_plane_icp_from(
+            let both = crate::estimator::refine_with_plane_icp_searched_from(
                 &pair.src,
                 &pair.tgt,
                 &[model, icp],
                 range,
+                est.search_options(),
             )
             .unwrap();
+            assert_eq!(p.refined_path, Some(both.path));
+            let both = both.pose;
             assert!(
                 close(p.refined, pair_errors(&both, &truth)),
                 "{:?}",

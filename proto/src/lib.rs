@@ -61,6 +61,11 @@ pub mod response_flags {
     /// unless started with `--flow-refine none` / `--pose-refine none` or asked not to by
     /// [`super::flags::SKIP_REFINEMENT`]).
     pub const REFINED: u32 = 1 << 0;
+    /// A pose whose two independent starts (the rcp estimator's network and point-to-point ICP
+    /// from identity), each refined, agreed and kept the crops' cut, so the daemon answered
+    /// without its wider search (`rcpd --pose-early-accept`): on validation pairs such answers
+    /// were as accurate as the search's. Clear when the search decided, or for flow.
+    pub const STARTS_AGREED: u32 = 1 << 1;
 }
 
 /// What a request asks for. Sent as a `u32`; 0 is deliberately no task so a zeroed header is
@@ -357,6 +362,11 @@ impl ResponseHeader {
     /// A refinement ran after the estimator's first answer ([`response_flags::REFINED`]).
     pub fn refined(&self) -> bool {
         self.flags & response_flags::REFINED != 0
+    }
+
+    /// The pose's two starts agreed and no search ran ([`response_flags::STARTS_AGREED`]).
+    pub fn starts_agreed(&self) -> bool {
+        self.flags & response_flags::STARTS_AGREED != 0
     }
 
     /// Ok, or the error this response carries (an unknown status maps to `Internal`).

@@ -727,6 +727,9 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: &rayon::Thre
     if estimate.refined {
         response.flags |= rcp_proto::response_flags::REFINED;
     }
+    if estimate.starts_agreed {
+        response.flags |= rcp_proto::response_flags::STARTS_AGREED;
+    }
     response.residual = estimate.residual.unwrap_or(-1.0);
     response.flow_rows = if shape.task == Task::Flow {
         shape.source_points as u32

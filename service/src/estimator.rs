@@ -24,6 +24,9 @@ pub struct Estimate {
     pub model: Duration,
     /// A refinement ran after the estimator's first answer.
     pub refined: bool,
+    /// A pose's refinement answered from two agreeing starts, without its search
+    /// (`rcp_proto::response_flags::STARTS_AGREED`).
+    pub starts_agreed: bool,
 }
 
 /// An estimator could not answer for this input; the message names the reason.
@@ -162,6 +165,9 @@ pub struct EstimatorOptions {
     /// The plane refinement's search fits every N-th source point first (1: the whole
     /// source; `rcp_pose::estimator::MAX_SEARCH_STRIDE`).
     pub pose_search_stride: usize,
+    /// The plane refinement answers without its search when the network's start and ICP's
+    /// agree (`rcp_pose::estimator::SearchOptions::early_accept`).
+    pub pose_early_accept: bool,
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
@@ -195,15 +201,7 @@ pub fn build(
 ) -> Result<Arc<dyn Estimator>, BuildError> {
     match kind {
         EstimatorKind::Icp => Ok(Arc::new(crate::icp::IcpEstimator::new(options.icp))),
-        EstimatorKind::Rcp => Ok(Arc::new(crate::rcp::RcpEstimator::load(
-            options.weights.as_ref(),
-            options.pose_weights.as_ref(),
-            options.flow_refine_params(),
-            options.pose_refine,
-            options.pose_rotation_range_deg,
-            options.pose_search_stride,
-            options.pose_second_start,
-        )?)),
+        EstimatorKind::Rcp => Ok(Arc::new(crate::rcp::RcpEstimator::load(options)?)),
     }
 }
 
@@ -228,6 +226,7 @@ mod tests {
             pose_refine: PoseRefine::Plane,
             pose_rotation_range_deg: 55.0,
             pose_search_stride: 1,
+            pose_early_accept: true,
             pose_second_start: None,
             icp: crate::icp::IcpSettings::default(),
         }

@@ -63,6 +63,7 @@ impl IcpEstimator {
                 preprocess,
                 model: Duration::ZERO,
                 refined: false,
+                starts_agreed: false,
             });
         };
         let params = IcpParams {
@@ -80,6 +81,7 @@ impl IcpEstimator {
             preprocess,
             model,
             refined: false,
+            starts_agreed: false,
         })
     }
 }

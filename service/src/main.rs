@@ -86,6 +86,13 @@ struct Args {
     #[arg(long, value_name = "N", default_value_t = 1,
           value_parser = clap::value_parser!(u16).range(1..=rcp_pose::estimator::MAX_SEARCH_STRIDE as i64))]
     pose_search_stride: u16,
+    /// `--pose-refine plane` refines the network's pose and ICP's first, and answers at once
+    /// when the two agree (0.5 deg, 0.005), keep the crops' cut and lie within the rotation
+    /// range; otherwise it runs the whole search. `true` (default): 43 % of 210 validation
+    /// pairs answered so, accuracy unchanged (README, "Registration as served", step 8).
+    /// `false`: the whole search for every pair.
+    #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
+    pose_early_accept: bool,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
     /// pose, at twice the cost; `false`: the network's own start only. Default: what the pose
@@ -213,6 +220,7 @@ fn main() -> ExitCode {
             pose_refine: args.pose_refine,
             pose_rotation_range_deg: args.pose_rotation_range,
             pose_search_stride: usize::from(args.pose_search_stride),
+            pose_early_accept: args.pose_early_accept,
             pose_second_start: args.pose_second_start,
             icp: IcpSettings {
                 max_iterations: args.icp_max_iterations,
@@ -255,8 +263,8 @@ fn main() -> ExitCode {
                 .get_name(),
             if args.pose_refine == PoseRefine::Plane {
                 format!(
-                    " rotation_range={} search_stride={}",
-                    args.pose_rotation_range, args.pose_search_stride
+                    " rotation_range={} search_stride={} early_accept={}",
+                    args.pose_rotation_range, args.pose_search_stride, args.pose_early_accept
                 )
             } else {
                 String::new()

@@ -10,8 +10,9 @@ use std::path::{Path, PathBuf};
 use rcp_geom::{PatchRefineParams, refine_flow_by_patches};
 use rcp_model::RcpFlowEstimator;
 use rcp_pose::RcpPoseEstimator;
+use rcp_pose::estimator::SearchPath;
 
-use crate::estimator::{Estimate, Estimator, EstimatorError, PoseRefine, timed};
+use crate::estimator::{Estimate, Estimator, EstimatorError, EstimatorOptions, PoseRefine, timed};
 
 // The wire's limits and the network's are written twice (rcp-model knows nothing of the
 // protocol); these keep them equal.
@@ -58,16 +59,11 @@ fn origin(path: Option<&Path>) -> String {
 }
 
 impl RcpEstimator {
-    /// Loads the flow and pose networks from the given files, or the shipped weights.
-    pub fn load(
-        flow_weights: Option<&PathBuf>,
-        pose_weights: Option<&PathBuf>,
-        flow_refine: Option<PatchRefineParams>,
-        pose_refine: PoseRefine,
-        pose_rotation_range_deg: f64,
-        pose_search_stride: usize,
-        pose_second_start: Option<bool>,
-    ) -> Result<Self, RcpLoadError> {
+    /// Loads the flow and pose networks from `options`' files, or the shipped weights, with
+    /// `options`' refinements.
+    pub fn load(options: &EstimatorOptions) -> Result<Self, RcpLoadError> {
+        let flow_weights = options.weights.as_ref();
+        let pose_weights = options.pose_weights.as_ref();
         let flow = match flow_weights {
             Some(p) => RcpFlowEstimator::from_safetensors(p),
             None => RcpFlowEstimator::from_bytes(SHIPPED_FLOW_WEIGHTS),
@@ -84,24 +80,25 @@ impl RcpEstimator {
             origin: origin(pose_weights.map(PathBuf::as_path)),
             source,
         })?;
-        if let Some(on) = pose_second_start {
+        if let Some(on) = options.pose_second_start {
             pose.set_second_start(on);
         }
-        pose.set_rotation_range_deg(pose_rotation_range_deg)
+        pose.set_rotation_range_deg(options.pose_rotation_range_deg)
             .map_err(|source| RcpLoadError::Pose {
                 origin: "--pose-rotation-range".to_string(),
                 source,
             })?;
-        pose.set_search_stride(pose_search_stride)
+        pose.set_search_stride(options.pose_search_stride)
             .map_err(|source| RcpLoadError::Pose {
                 origin: "--pose-search-stride".to_string(),
                 source,
             })?;
+        pose.set_early_accept(options.pose_early_accept);
         Ok(Self {
             flow,
             pose,
-            flow_refine,
-            pose_refine,
+            flow_refine: options.flow_refine_params(),
+            pose_refine: options.pose_refine,
         })
     }
 }
@@ -166,6 +163,7 @@ impl Estimator for RcpEstimator {
             preprocess: std::time::Duration::ZERO,
             model,
             refined: params.is_some(),
+            starts_agreed: false,
         })
     }
 
@@ -184,16 +182,20 @@ impl Estimator for RcpEstimator {
             PoseRefine::None
         };
         let (pose, model) = timed(|| match how {
-            PoseRefine::None => self.pose.pose(source, target, iterations_net),
-            PoseRefine::Plane => {
-                self.pose
-                    .pose_refined_by_plane_icp(source, target, iterations_net)
-            }
+            PoseRefine::None => self
+                .pose
+                .pose(source, target, iterations_net)
+                .map(|p| (p, false)),
+            PoseRefine::Plane => self
+                .pose
+                .pose_refined_by_plane_icp_explained(source, target, iterations_net)
+                .map(|r| (r.pose, r.path == SearchPath::Agreed)),
             PoseRefine::Icp => self
                 .pose
-                .pose_refined_by_icp(source, target, iterations_net),
+                .pose_refined_by_icp(source, target, iterations_net)
+                .map(|p| (p, false)),
         });
-        let pose = pose.map_err(|e| EstimatorError(e.to_string()))?;
+        let (pose, starts_agreed) = pose.map_err(|e| EstimatorError(e.to_string()))?;
         Ok(Estimate {
             transform: Some(pose),
             iterations: iterations as u32,
@@ -201,6 +203,7 @@ impl Estimator for RcpEstimator {
             preprocess: std::time::Duration::ZERO,
             model,
             refined: how != PoseRefine::None,
+            starts_agreed,
         })
     }
 }
@@ -218,15 +221,19 @@ mod tests {
             (Some(true), true),
             (Some(false), false),
         ] {
-            let est = RcpEstimator::load(
-                None,
-                None,
-                None,
-                PoseRefine::None,
-                rcp_pose::estimator::default_rotation_range_deg(),
-                1,
-                flag,
-            )
+            let est = RcpEstimator::load(&EstimatorOptions {
+                weights: None,
+                pose_weights: None,
+                flow_refine: crate::estimator::FlowRefine::None,
+                flow_refine_merge_rounds: 0,
+                flow_refine_object_search: 0.0,
+                pose_refine: PoseRefine::None,
+                pose_rotation_range_deg: rcp_pose::estimator::default_rotation_range_deg(),
+                pose_search_stride: 1,
+                pose_early_accept: true,
+                pose_second_start: flag,
+                icp: crate::icp::IcpSettings::default(),
+            })
             .unwrap();
             assert_eq!(est.pose.net().config().second_start, want, "{flag:?}");
         }

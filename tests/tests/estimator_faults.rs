@@ -62,6 +62,7 @@ fn estimate(transform: Option<rcp_geom::RigidTransform>) -> Estimate {
         preprocess: Duration::ZERO,
         model: Duration::ZERO,
         refined: false,
+        starts_agreed: false,
     }
 }
 
@@ -120,6 +121,7 @@ impl InProcess {
                 pose_refine: PoseRefine::None,
                 pose_rotation_range_deg: 55.0,
                 pose_search_stride: 1,
+                pose_early_accept: true,
                 pose_second_start: None,
                 icp: IcpSettings::default(),
             },

@@ -410,6 +410,41 @@ fn rcpd_serves_poses_with_a_thinned_search_and_refuses_a_stride_out_of_range() {
     }
 }
 
+/// A pair whose network start and ICP start agree is answered without the search by default
+/// and says so (`starts_agreed`, `early_accept=true` in the ready line); `--pose-early-accept
+/// false` shows in the ready line and runs the whole search for the same pair. Both answers
+/// land within 2 degrees and 0.01.
+#[test]
+fn rcpd_answers_agreeing_starts_without_the_search_unless_told_to_search_always() {
+    let served = |flag: Option<&str>| {
+        let early = flag.unwrap_or("true");
+        let service = unique_service(&format!("pose-early-{early}"));
+        let mut args = vec!["--workers", "1"];
+        if let Some(f) = flag {
+            args.extend(["--pose-early-accept", f]);
+        }
+        let daemon = Daemon::start(&service, &args);
+        assert!(
+            daemon.log_text().contains(&format!("early_accept={early}")),
+            "ready line without early_accept={early}:\n{}",
+            daemon.log_text()
+        );
+        let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
+        let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, 3_000_002);
+        let m = pair.transform.expect("simulated pairs know their motion");
+        let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
+        let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
+        let (rot, off) = pose_error(&pose.transform, &truth);
+        assert!(
+            pose.refined && rot < 2.0 && off < 0.01,
+            "early accept {early}: {rot} deg, {off} off"
+        );
+        pose.starts_agreed
+    };
+    assert!(served(None), "the two starts of pair 3000002 agree");
+    assert!(!served(Some("false")), "the whole search ran");
+}
+
 /// Degenerate clouds (every point the same, all points on one line, a flat grid) reach the
 /// networks and both refinements: each request gets a finite answer or a typed refusal, and
 /// the daemon keeps serving a normal request afterwards.

@@ -279,6 +279,7 @@ fn run(args: &Args) -> Result<(), String> {
                         "matrix": rows,
                         "iterations": pose.iterations,
                         "refined": pose.refined,
+                        "starts_agreed": pose.starts_agreed,
                         "residual": pose.residual,
                         "output": output.as_ref().map(|p| p.display().to_string()),
                         "timings": timings_json(&pose.timings, pose.round_trip),
@@ -292,13 +293,18 @@ fn run(args: &Args) -> Result<(), String> {
                     );
                 }
                 println!(
-                    "rotation {:.4} deg, translation ({:.4}, {:.4}, {:.4}), iterations {}{}{}; {}",
+                    "rotation {:.4} deg, translation ({:.4}, {:.4}, {:.4}), iterations {}{}{}{}; {}",
                     pose.transform.angle_degrees(),
                     t.x,
                     t.y,
                     t.z,
                     pose.iterations,
                     refined_text(pose.refined),
+                    if pose.starts_agreed {
+                        ", starts agreed"
+                    } else {
+                        ""
+                    },
                     pose.residual
                         .map(|r| format!(", residual {r:.5} m"))
                         .unwrap_or_default(),

@@ -18,6 +18,8 @@ pub struct Report {
     pub sent: u64,
     pub answered: u64,
     pub ok: u64,
+    /// [`ClientResult::starts_agreed`], summed.
+    pub starts_agreed: u64,
     pub timeouts: u64,
     pub errors: BTreeMap<String, u64>,
     pub failed_clients: Vec<(usize, String)>,
@@ -34,6 +36,7 @@ impl Report {
             sent: 0,
             answered: 0,
             ok: 0,
+            starts_agreed: 0,
             timeouts: 0,
             errors: BTreeMap::new(),
             failed_clients: Vec::new(),
@@ -50,6 +53,7 @@ impl Report {
             r.sent += c.sent;
             r.answered += c.answered;
             r.ok += c.ok;
+            r.starts_agreed += c.starts_agreed;
             r.timeouts += c.timeouts;
             for (k, v) in &c.errors {
                 *r.errors.entry(k.clone()).or_default() += v;
@@ -107,6 +111,13 @@ impl Report {
             self.timeouts,
             self.throughput()
         );
+        if plan.task == rcp_proto::Task::Pose {
+            let _ = writeln!(
+                s,
+                "poses answered by two agreeing starts, without the search: {} of {} ok",
+                self.starts_agreed, self.ok
+            );
+        }
         if plan.rate > 0.0 && self.scheduled > self.sent {
             let _ = writeln!(
                 s,
@@ -195,6 +206,7 @@ impl Report {
             "sent": self.sent,
             "answered": self.answered,
             "ok": self.ok,
+            "starts_agreed": self.starts_agreed,
             "timeouts": self.timeouts,
             "errors_by_code": self.errors,
             "failed_clients": self.failed_clients.iter()

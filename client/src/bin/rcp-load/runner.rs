@@ -122,6 +122,9 @@ pub struct ClientResult {
     /// Responses received (ok or error status).
     pub answered: u64,
     pub ok: u64,
+    /// Ok pose responses whose two starts agreed, answered without the daemon's search
+    /// (`rcp_proto::response_flags::STARTS_AGREED`).
+    pub starts_agreed: u64,
     /// Error responses and client-side failures, by code name.
     pub errors: BTreeMap<String, u64>,
     pub timeouts: u64,
@@ -139,6 +142,7 @@ impl ClientResult {
             sent: 0,
             answered: 0,
             ok: 0,
+            starts_agreed: 0,
             errors: BTreeMap::new(),
             timeouts: 0,
             hists: Hists::new(),
@@ -241,9 +245,10 @@ pub fn run_client(
         let latency = done.duration_since(intended);
         let ok = outcome.is_ok();
         match &outcome {
-            Ok((server, write)) => {
+            Ok((server, write, agreed)) => {
                 result.answered += 1;
                 result.ok += 1;
+                result.starts_agreed += u64::from(*agreed);
                 let round_trip = done.duration_since(began);
                 let h = &mut result.hists;
                 record(&mut h.latency, latency);
@@ -296,7 +301,7 @@ fn one_request(
     client: &mut Client,
     plan: &Plan,
     pair: &Pair,
-) -> Result<(rcp_proto::StageTimings, Duration), ClientError> {
+) -> Result<(rcp_proto::StageTimings, Duration, bool), ClientError> {
     let began = Instant::now();
     let mut loan = client.loan_with(
         plan.task,
@@ -312,7 +317,11 @@ fn one_request(
     let reply = loan.send()?;
     // Touch the reply where it lies so the read is part of the measurement.
     std::hint::black_box(reply.flow().last());
-    Ok((reply.header().timings, write))
+    Ok((
+        reply.header().timings,
+        write,
+        reply.header().starts_agreed(),
+    ))
 }
 
 /// A daemon that is gone or full answers at once; pause briefly so a client does not spin.
