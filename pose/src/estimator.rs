@@ -118,7 +118,8 @@ impl RcpPoseEstimator {
     }
 
     /// Whether [`RcpPoseEstimator::pose_refined_by_plane_icp`] answers without its search when
-    /// the network's start and ICP's agree ([`SearchOptions::early_accept`], on by default).
+    /// the network's start and ICP's agree and the probe does not object
+    /// ([`SearchOptions::early_accept`], on by default).
     pub fn set_early_accept(&mut self, on: bool) {
         self.search.early_accept = on;
     }
@@ -274,14 +275,16 @@ pub const THINNED_SEARCH_MIN_POINTS: usize = 256;
 
 /// How far apart (degrees) the answers of the first two starts may turn for the refinement to
 /// accept them without its search ([`SearchOptions::early_accept`]).
-/// The network's pose and ICP's from identity fall into different wrong basins when they fail,
-/// so two answers that agree are the search's answer: session 15, selection set (seeds
-/// 3000000 and 5000000, 30 pairs each; 7000000, 50; 9000000, 100; 7 iterations; Error(R) deg
-/// / Error(t), pairs under 2 deg and 0.02), served 0.758 / 0.0052, 202 of 210; with this
-/// gate 0.757 / 0.0051, 203, 91 pairs (43 %) answered without the search. 1 deg and 0.01
-/// accepted 46 %, 0.2 deg and 0.002 42 %, with the same figures. Two starts without the
+/// The network's pose and ICP's from identity mostly fall into different wrong basins when
+/// they fail, so two answers that agree are mostly the search's answer (near a symmetry they
+/// are not: [`PROBE_MARGIN`]). Session 15, selection set (seeds 3000000 and 5000000, 30 pairs
+/// each; 7000000, 50; 9000000, 100; 7 iterations; Error(R) deg / Error(t), pairs under 2 deg
+/// and 0.02), before the probe: served 0.758 / 0.0052, 202 of 210; with the two starts'
+/// agreement 0.757 / 0.0051, 203, 91 pairs (43 %) answered without the search. 1 deg and
+/// 0.01 accepted 46 %, 0.2 deg and 0.002 42 %, with the same figures. Two starts without the
 /// network (ICP's and the centroids put together) agree less often (31 %) and once on a
-/// symmetric pose 38 deg off. `pose/examples/pose_gate.rs`, `runs/eval-s15/gate/`.
+/// symmetric pose 38 deg off. `pose/examples/pose_gate.rs`, `runs/eval-s15/gate/`; the
+/// shipped gate's figures: the top-level README, "Registration as served", step 8.
 pub const AGREEMENT_DEG: f64 = 0.5;
 
 /// How much more than the agreed answer (a share of its trimmed cost) the probe of
@@ -305,8 +308,9 @@ pub struct SearchOptions {
     pub stride: usize,
     /// When the first two starts, each refined as the search refines it and fitted once more
     /// over the nearest [`POLISH_KEEP`] share, agree ([`AGREEMENT_DEG`],
-    /// [`AGREEMENT_DISTANCE`]), lie within the rotation range and keep the one cut
-    /// ([`CUT_DOUBT`]), the lower-cost one is the answer and the search does not run.
+    /// [`AGREEMENT_DISTANCE`], in the pair's [`InputFrame`]), lie within the rotation range
+    /// and keep the one cut ([`CUT_DOUBT`]), and the probe does not land elsewhere as cheaply
+    /// ([`PROBE_MARGIN`]), the lower-cost one is the answer and the search does not run.
     pub early_accept: bool,
 }
 
@@ -652,13 +656,24 @@ fn refine_onto(
     // the gate's answers, and the search's first candidates when it runs
     let given_refined = clouds.refine_all(given);
     let check = clouds.check_hulls();
-    if search.early_accept
-        && let Some(pose) = agreed_answer(&clouds, &check, &given_refined, range_deg)
-    {
-        return Ok(Refined {
-            pose,
-            path: SearchPath::Agreed,
-        });
+    if search.early_accept {
+        // the gate judges fits of the whole source whatever the search's stride: its rule was
+        // measured so, and with stride 4 thinned fits let a pose 32 deg off through (1000024)
+        let fitted: Vec<RigidTransform> = if clouds.thinned.is_none() {
+            given_refined.iter().take(2).map(|r| r.0).collect()
+        } else {
+            given
+                .par_iter()
+                .take(2)
+                .map(|s| clouds.fit_whole(s))
+                .collect()
+        };
+        if let Some(pose) = agreed_answer(&clouds, &check, &fitted, range_deg) {
+            return Ok(Refined {
+                pose,
+                path: SearchPath::Agreed,
+            });
+        }
     }
     let hulls = clouds.hulls(visibility::hull_directions());
     let first = first_search(&clouds, &hulls, given, given_refined, range_deg)?;
@@ -682,21 +697,21 @@ fn refine_onto(
     })
 }
 
-/// The answer of the first two of `refined` (starts refined by [`Clouds::refine`]) when they
+/// The answer of the first two of `fitted` (starts fitted by [`Clouds::fit_whole`]) when they
 /// agree ([`SearchOptions::early_accept`]): each polished ([`Clouds::polish`]), both within
 /// [`AGREEMENT_DEG`] and [`AGREEMENT_DISTANCE`] of each other, within `range_deg` and keeping
 /// the one cut (`check`, [`CUT_DOUBT`]); and the probe, identity with the centroids put
-/// together refined and polished alike, either lands with the first start's answer or costs
+/// together fitted and polished alike, either lands with the first start's answer or costs
 /// more than [`PROBE_MARGIN`] over theirs. The one of the lower trimmed cost is the answer;
 /// None otherwise. The probe runs only for starts that agree, so a pair that goes on to the
 /// search pays two polishes more than the search itself.
 fn agreed_answer(
     clouds: &Clouds,
     check: &visibility::Hulls,
-    refined: &[(RigidTransform, f32)],
+    fitted: &[RigidTransform],
     range_deg: f64,
 ) -> Option<RigidTransform> {
-    let [(first, _), (second, _), ..] = refined else {
+    let [first, second, ..] = fitted else {
         return None;
     };
     let (first, second) = rayon::join(|| clouds.polish(first), || clouds.polish(second));
@@ -704,11 +719,7 @@ fn agreed_answer(
     if !(together(&first, &second) && kept(&first) && kept(&second)) {
         return None;
     }
-    let probe = clouds.polish(
-        &clouds
-            .refine(&centroids_start(clouds), crate::net::ALIGNMENT_KEEP)
-            .0,
-    );
+    let probe = clouds.polish(&clouds.fit_whole(&centroids_start(clouds)));
     let (first_cost, second_cost) = (clouds.cost(&first), clouds.cost(&second));
     let (answer, cost) = if second_cost < first_cost {
         (second, second_cost)
@@ -787,6 +798,19 @@ impl<'a> Clouds<'a> {
             coarse,
             THINNED_SEARCH_FULL_ITERATIONS,
             keep,
+        )
+    }
+
+    /// A search ICP from `start` on the whole source, whatever the stride:
+    /// [`PLANE_ICP_ITERATIONS`] alternations over the nearest [`crate::net::ALIGNMENT_KEEP`]
+    /// share ([`Clouds::search_icp`] at stride 1).
+    fn fit_whole(&self, start: &RigidTransform) -> RigidTransform {
+        rcp_geom::trimmed_icp(
+            self.src,
+            self.target,
+            *start,
+            PLANE_ICP_ITERATIONS,
+            crate::net::ALIGNMENT_KEEP,
         )
     }
 
@@ -1217,8 +1241,7 @@ mod tests {
             );
         }
         // the probe lands elsewhere, at most PROBE_MARGIN over their cost
-        let keep = crate::net::ALIGNMENT_KEEP;
-        let probe = clouds.polish(&clouds.refine(&centroids_start(&clouds), keep).0);
+        let probe = clouds.polish(&clouds.fit_whole(&centroids_start(&clouds)));
         assert!(!together(&settled[0], &probe));
         let cost = clouds.cost(&settled[0]).min(clouds.cost(&settled[1]));
         assert!(clouds.cost(&probe) <= (1.0 + PROBE_MARGIN) * cost);

@@ -62,9 +62,10 @@ pub mod response_flags {
     /// [`super::flags::SKIP_REFINEMENT`]).
     pub const REFINED: u32 = 1 << 0;
     /// A pose whose two independent starts (the rcp estimator's network and point-to-point ICP
-    /// from identity), each refined, agreed and kept the crops' cut, so the daemon answered
-    /// without its wider search (`rcpd --pose-early-accept`): on validation pairs such answers
-    /// were as accurate as the search's. Clear when the search decided, or for flow.
+    /// from identity), each refined, agreed, kept the crops' cut and the rotation range, and
+    /// whose probe found nothing as cheap elsewhere, so the daemon answered without its wider
+    /// search (`rcpd --pose-early-accept`): on validation pairs such answers were as accurate
+    /// as the search's. Clear when the search decided, or for flow.
     pub const STARTS_AGREED: u32 = 1 << 1;
 }
 

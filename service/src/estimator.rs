@@ -166,7 +166,7 @@ pub struct EstimatorOptions {
     /// source; `rcp_pose::estimator::MAX_SEARCH_STRIDE`).
     pub pose_search_stride: usize,
     /// The plane refinement answers without its search when the network's start and ICP's
-    /// agree (`rcp_pose::estimator::SearchOptions::early_accept`).
+    /// agree and its probe does not object (`rcp_pose::estimator::SearchOptions::early_accept`).
     pub pose_early_accept: bool,
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.

@@ -87,10 +87,11 @@ struct Args {
           value_parser = clap::value_parser!(u16).range(1..=rcp_pose::estimator::MAX_SEARCH_STRIDE as i64))]
     pose_search_stride: u16,
     /// `--pose-refine plane` refines the network's pose and ICP's first, and answers at once
-    /// when the two agree (0.5 deg, 0.005), keep the crops' cut and lie within the rotation
-    /// range; otherwise it runs the whole search. `true` (default): 43 % of 210 validation
-    /// pairs answered so, accuracy unchanged (README, "Registration as served", step 8).
-    /// `false`: the whole search for every pair.
+    /// when the two agree (0.5 deg, 0.005), keep the crops' cut, lie within the rotation range
+    /// and a probe from identity does not land elsewhere within 10 % of their cost; otherwise
+    /// it runs the whole search. `true` (default): about 40 % of validation pairs answered so,
+    /// accuracy unchanged (README, "Registration as served", step 8). `false`: the whole
+    /// search for every pair.
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pose_early_accept: bool,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from

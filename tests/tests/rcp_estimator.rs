@@ -347,15 +347,24 @@ fn a_pose_request_in_metres_far_from_the_origin_is_served_in_the_trained_frame()
 }
 
 /// An operator trading accuracy for latency: `--pose-search-stride 4` shows in the ready line
-/// and reaches the refinement (its poses differ from the default daemon's, and land within 2
-/// degrees too); a stride outside 1..=4 is refused at start, naming the flag.
+/// and reaches the search (its poses differ from a stride-1 daemon's, and land within 2
+/// degrees too; both run the whole search, `--pose-early-accept false`, since an early answer
+/// fits the whole source whatever the stride); a stride outside 1..=4 is refused at start,
+/// naming the flag.
 #[test]
 fn rcpd_serves_poses_with_a_thinned_search_and_refuses_a_stride_out_of_range() {
     let poses = |stride: &str| {
         let service = unique_service(&format!("pose-stride{stride}"));
         let daemon = Daemon::start(
             &service,
-            &["--workers", "1", "--pose-search-stride", stride],
+            &[
+                "--workers",
+                "1",
+                "--pose-search-stride",
+                stride,
+                "--pose-early-accept",
+                "false",
+            ],
         );
         assert!(
             daemon
