@@ -63,13 +63,17 @@ fn main() -> anyhow::Result<()> {
         est.set_early_accept(on.parse()?);
     }
     let (mut network, mut icp, mut served) = (Vec::new(), Vec::new(), Vec::new());
+    let mut agreed = 0;
     for s in seed..seed + count {
         let d = generate_pose_detail(ShapeSplit::Train, s, &cfg);
         let p = &d.pair;
         let truth = rcp_pose::train::transform_of(p)?;
         let icp_pose = rcp_geom::icp(&p.src, &p.tgt, &rcp_geom::IcpParams::default())?.transform;
         let net = est.pose(&p.src, &p.tgt, iterations)?;
-        let out = est.pose_refined_by_plane_icp(&p.src, &p.tgt, iterations)?;
+        let refined = est.pose_refined_by_plane_icp_explained(&p.src, &p.tgt, iterations)?;
+        let out = refined.pose;
+        let early = refined.path == rcp_pose::estimator::SearchPath::Agreed;
+        agreed += usize::from(early);
         let e = pair_errors(&out, &truth);
         // the shape's extents along its own axes tell the meshes apart (the nut is flat)
         let extent = |k: usize| {
@@ -79,12 +83,13 @@ fn main() -> anyhow::Result<()> {
             hi - lo
         };
         println!(
-            "{s} (extents {:.2} {:.2} {:.2}): served R {:.2} t {:.4} | network R {:.2} | ICP R {:.2}",
+            "{s} (extents {:.2} {:.2} {:.2}): served R {:.2} t {:.4}{} | network R {:.2} | ICP R {:.2}",
             extent(0),
             extent(1),
             extent(2),
             e.error_r_deg,
             e.error_t,
+            if early { " (starts agreed)" } else { "" },
             pair_errors(&net, &truth).error_r_deg,
             pair_errors(&icp_pose, &truth).error_r_deg
         );
@@ -114,5 +119,9 @@ fn main() -> anyhow::Result<()> {
     );
     println!("ICP from identity: {}", summary(&icp));
     println!("served: {}", summary(&served));
+    println!(
+        "answered by the two starts' agreement, without the search: {agreed} of {}",
+        served.len()
+    );
     Ok(())
 }

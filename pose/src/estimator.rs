@@ -281,7 +281,7 @@ pub const THINNED_SEARCH_MIN_POINTS: usize = 256;
 /// each; 7000000, 50; 9000000, 100; 7 iterations; Error(R) deg / Error(t), pairs under 2 deg
 /// and 0.02), before the probe: served 0.758 / 0.0052, 202 of 210; with the two starts'
 /// agreement 0.757 / 0.0051, 203, 91 pairs (43 %) answered without the search. 1 deg and
-/// 0.01 accepted 46 %, 0.2 deg and 0.002 42 %, with the same figures. Two starts without the
+/// 0.01 accepted 45 %, 0.2 deg and 0.002 41 %, with the same figures. Two starts without the
 /// network (ICP's and the centroids put together) agree less often (31 %) and once on a
 /// symmetric pose 38 deg off. `pose/examples/pose_gate.rs`, `runs/eval-s15/gate/`; the
 /// shipped gate's figures: the top-level README, "Registration as served", step 8.
@@ -306,8 +306,9 @@ pub struct SearchOptions {
     /// The search ICPs fit every `stride`-th source point first ([`MAX_SEARCH_STRIDE`]); 1
     /// fits the whole source.
     pub stride: usize,
-    /// When the first two starts, each refined as the search refines it and fitted once more
-    /// over the nearest [`POLISH_KEEP`] share, agree ([`AGREEMENT_DEG`],
+    /// When the first two starts, each fitted on the whole source as the stride-1 search fits a
+    /// start ([`Clouds::fit_whole`], whatever `stride`) and once more over the nearest
+    /// [`POLISH_KEEP`] share, agree ([`AGREEMENT_DEG`],
     /// [`AGREEMENT_DISTANCE`], in the pair's [`InputFrame`]), lie within the rotation range
     /// and keep the one cut ([`CUT_DOUBT`]), and the probe does not land elsewhere as cheaply
     /// ([`PROBE_MARGIN`]), the lower-cost one is the answer and the search does not run.
@@ -653,20 +654,19 @@ fn refine_onto(
     search: SearchOptions,
 ) -> Result<Refined, PoseError> {
     let clouds = Clouds::new(src, target, search.stride)?;
-    // the gate's answers, and the search's first candidates when it runs
-    let given_refined = clouds.refine_all(given);
+    // the search's first candidates; on the whole source also the gate's fits
+    let whole_refined = clouds.thinned.is_none().then(|| clouds.refine_all(given));
     let check = clouds.check_hulls();
     if search.early_accept {
         // the gate judges fits of the whole source whatever the search's stride: its rule was
         // measured so, and with stride 4 thinned fits let a pose 32 deg off through (1000024)
-        let fitted: Vec<RigidTransform> = if clouds.thinned.is_none() {
-            given_refined.iter().take(2).map(|r| r.0).collect()
-        } else {
-            given
+        let fitted: Vec<RigidTransform> = match &whole_refined {
+            Some(refined) => refined.iter().take(2).map(|r| r.0).collect(),
+            None => given
                 .par_iter()
                 .take(2)
                 .map(|s| clouds.fit_whole(s))
-                .collect()
+                .collect(),
         };
         if let Some(pose) = agreed_answer(&clouds, &check, &fitted, range_deg) {
             return Ok(Refined {
@@ -675,6 +675,7 @@ fn refine_onto(
             });
         }
     }
+    let given_refined = whole_refined.unwrap_or_else(|| clouds.refine_all(given));
     let hulls = clouds.hulls(visibility::hull_directions());
     let first = first_search(&clouds, &hulls, given, given_refined, range_deg)?;
     if check.uncut(&first.answer) <= CUT_DOUBT {
@@ -704,7 +705,8 @@ fn refine_onto(
 /// together fitted and polished alike, either lands with the first start's answer or costs
 /// more than [`PROBE_MARGIN`] over theirs. The one of the lower trimmed cost is the answer;
 /// None otherwise. The probe runs only for starts that agree, so a pair that goes on to the
-/// search pays two polishes more than the search itself.
+/// search pays two polishes more than the search itself (and, with a search stride over 1,
+/// two fits of the whole source; one fit and polish more where the probe refuses).
 fn agreed_answer(
     clouds: &Clouds,
     check: &visibility::Hulls,
@@ -1026,8 +1028,9 @@ fn settle(
 }
 
 impl RcpPoseEstimator {
-    /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp_from`] its pose and from
-    /// the pose of point-to-point ICP from identity (when ICP finds one). Measured on two
+    /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp_searched_from`] its pose
+    /// and the pose of point-to-point ICP from identity (when ICP finds one), as
+    /// [`RcpPoseEstimator::search_options`] say (stride, early answer). Measured on two
     /// selection splits of 30 pairs (seeds 3000000 and 5000000, 7 iterations), mean Error(R)
     /// with the single-axis restarts only (session 7): from the network's pose alone 2.07 and
     /// 2.81 deg, from ICP's alone 7.08 and 8.50, from both 1.64 and 1.66 (Error(t) 0.043 and
@@ -1168,10 +1171,10 @@ mod tests {
         assert_eq!(est.search_stride(), MAX_SEARCH_STRIDE);
     }
 
-    /// Two starts that settle in one basin answer without the search; starts that settle
-    /// apart, or a single start, leave the search's answer as it was, bit for bit.
+    /// Two starts that settle in one basin answer without the search, whatever the search's
+    /// stride; starts that settle apart are searched.
     #[test]
-    fn agreeing_starts_answer_without_the_search_and_others_leave_the_search_as_it_was() {
+    fn agreeing_starts_answer_without_the_search_and_others_are_searched() {
         let pair = generate_pose_pair(ShapeSplit::Validation, 3_000_002);
         let truth = crate::train::transform_of(&pair).unwrap();
         let icp = rcp_geom::icp(&pair.src, &pair.tgt, &rcp_geom::IcpParams::default())
@@ -1199,10 +1202,13 @@ mod tests {
         let apart = [icp, turn(90.0)];
         let gated = refine(&apart, SearchOptions::SERVED);
         assert_ne!(gated.path, SearchPath::Agreed);
-        assert_eq!(gated, refine(&apart, SearchOptions::FULL));
-        let single = refine(&near[..1], SearchOptions::SERVED);
-        assert_ne!(single.path, SearchPath::Agreed);
-        assert_eq!(single, refine(&near[..1], SearchOptions::FULL));
+        assert_lands_on(&truth, &gated.pose, 2.0);
+        // with the search thinned, the gate still fits the whole source: the same answer
+        let thinned = SearchOptions {
+            stride: MAX_SEARCH_STRIDE,
+            ..SearchOptions::SERVED
+        };
+        assert_eq!(refine(&near, thinned), agreed);
     }
 
     /// Validation pair 15000112, near a symmetry: the network's pose and ICP's settle together

@@ -4,7 +4,6 @@
 # (early accept), and with the default and --pose-search-stride 4; output NAME-TAG.{log,json,png}
 # and rcpd-NAME-TAG.log here. Session 15 ran
 #   s15-load.sh pose /tmp/s12pairs   (rcp-sim pose --split val --count 50 --seed 13000000)
-#   s15-load.sh view /tmp/s13view    (rcp-sim pose --split val --count 30 --seed 3000000 --crop view)
 set -x
 NAME=$1; PAIRS=$2
 cd /work/main
