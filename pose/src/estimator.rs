@@ -665,7 +665,7 @@ fn refine_onto(
             None => given
                 .par_iter()
                 .take(2)
-                .map(|s| clouds.fit_whole(s))
+                .map(|s| clouds.fit_whole(s, crate::net::ALIGNMENT_KEEP))
                 .collect(),
         };
         if let Some(pose) = agreed_answer(&clouds, &check, &fitted, range_deg) {
@@ -721,7 +721,8 @@ fn agreed_answer(
     if !(together(&first, &second) && kept(&first) && kept(&second)) {
         return None;
     }
-    let probe = clouds.polish(&clouds.fit_whole(&centroids_start(clouds)));
+    let probe = clouds.fit_whole(&centroids_start(clouds), crate::net::ALIGNMENT_KEEP);
+    let probe = clouds.polish(&probe);
     let (first_cost, second_cost) = (clouds.cost(&first), clouds.cost(&second));
     let (answer, cost) = if second_cost < first_cost {
         (second, second_cost)
@@ -791,7 +792,7 @@ impl<'a> Clouds<'a> {
     /// [`THINNED_SEARCH_FULL_ITERATIONS`] on the whole.
     fn search_icp(&self, start: RigidTransform, keep: f64) -> RigidTransform {
         let Some(thinned) = &self.thinned else {
-            return rcp_geom::trimmed_icp(self.src, self.target, start, PLANE_ICP_ITERATIONS, keep);
+            return self.fit_whole(&start, keep);
         };
         let coarse = rcp_geom::trimmed_icp(thinned, self.target, start, PLANE_ICP_ITERATIONS, keep);
         rcp_geom::trimmed_icp(
@@ -803,23 +804,17 @@ impl<'a> Clouds<'a> {
         )
     }
 
-    /// A search ICP from `start` on the whole source, whatever the stride:
-    /// [`PLANE_ICP_ITERATIONS`] alternations over the nearest [`crate::net::ALIGNMENT_KEEP`]
-    /// share ([`Clouds::search_icp`] at stride 1).
-    fn fit_whole(&self, start: &RigidTransform) -> RigidTransform {
-        rcp_geom::trimmed_icp(
-            self.src,
-            self.target,
-            *start,
-            PLANE_ICP_ITERATIONS,
-            crate::net::ALIGNMENT_KEEP,
-        )
+    /// [`PLANE_ICP_ITERATIONS`] alternations from `start` over the nearest `keep` share of
+    /// the whole source, whatever the stride: [`Clouds::search_icp`] at stride 1, the gate's
+    /// fits ([`crate::net::ALIGNMENT_KEEP`]) and the polish ([`POLISH_KEEP`]).
+    fn fit_whole(&self, start: &RigidTransform, keep: f64) -> RigidTransform {
+        rcp_geom::trimmed_icp(self.src, self.target, *start, PLANE_ICP_ITERATIONS, keep)
     }
 
     /// The last fit of an answer: [`PLANE_ICP_ITERATIONS`] alternations over the nearest
     /// [`POLISH_KEEP`] share of the whole source.
     fn polish(&self, t: &RigidTransform) -> RigidTransform {
-        rcp_geom::trimmed_icp(self.src, self.target, *t, PLANE_ICP_ITERATIONS, POLISH_KEEP)
+        self.fit_whole(t, POLISH_KEEP)
     }
 
     /// A search ICP from `start` ([`Clouds::search_icp`]) and its trimmed cost.
@@ -1247,7 +1242,8 @@ mod tests {
             );
         }
         // the probe lands elsewhere, at most PROBE_MARGIN over their cost
-        let probe = clouds.polish(&clouds.fit_whole(&centroids_start(&clouds)));
+        let probe = clouds.fit_whole(&centroids_start(&clouds), crate::net::ALIGNMENT_KEEP);
+        let probe = clouds.polish(&probe);
         assert!(!together(&settled[0], &probe));
         let cost = clouds.cost(&settled[0]).min(clouds.cost(&settled[1]));
         assert!(clouds.cost(&probe) <= (1.0 + PROBE_MARGIN) * cost);

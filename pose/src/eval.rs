@@ -154,9 +154,9 @@ pub enum Refinement {
     /// point-to-point ICP (default parameters) from the model's pose (`--refine-icp`)
     Icp,
     /// trimmed point-to-plane ICP from the model's pose and from ICP's
-    /// ([`crate::estimator::refine_with_plane_icp_thinned_from`] at the estimator's search
-    /// stride: what rcpd serves, by default with stride 1; `--refine-plane`); adds a row of
-    /// the same refinement from ICP's pose alone
+    /// ([`crate::estimator::refine_with_plane_icp_searched_from`] with the estimator's
+    /// search options: what rcpd serves; `--refine-plane`); adds a row of the same search from
+    /// ICP's pose alone (one start, so never answered early)
     Plane,
 }
 
