@@ -9,7 +9,9 @@
 //!   plane`: 52 starts, the default rotation range) from the shipped pose network's
 //!   7-iteration pose and ICP's on a 2048-point validation pair (`plane-served`, whose answer
 //!   the first search settles), and from the identity on a training pair whose first answer is
-//!   doubted, so the second search runs too (`plane-doubted`); both again with the search's
+//!   doubted, so the second search runs too (`plane-doubted`), and from ICP's pose on a
+//!   validation pair whose second answer is doubted too, so the far slides run as well
+//!   (`plane-slid-far`); the first two again with the search's
 //!   ICPs on every fourth source point (`rcpd --pose-search-stride 4`: `plane-stride4`,
 //!   `plane-doubted-stride4`). `plane-served` and `plane-doubted` run the whole search,
 //!   as `rcpd --pose-early-accept false` does; on validation pair 3000002, whose two starts
@@ -145,6 +147,23 @@ fn pose(c: &mut Criterion) {
                 &identity,
                 range,
                 4,
+            ))
+        })
+    });
+    // validation pair 17000026 from ICP's pose: both searches end slid along the shape and
+    // break the cut, so the far slides run too (the estimator's test
+    // `answers_slid_beyond_the_second_searchs_reach_are_brought_back_by_far_slides`)
+    let slid = generate_pose_pair(ShapeSplit::Validation, 17_000_026);
+    let slid_start = [icp(&slid.src, &slid.tgt, &IcpParams::default())
+        .expect("ICP's pose")
+        .transform];
+    g.bench_function("plane-slid-far/2048", |b| {
+        b.iter(|| {
+            black_box(refine_with_plane_icp_from(
+                &slid.src,
+                &slid.tgt,
+                &slid_start,
+                range,
             ))
         })
     });

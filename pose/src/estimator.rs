@@ -337,9 +337,11 @@ pub enum SearchPath {
     Agreed,
     /// The first search's answer kept the cut ([`CUT_DOUBT`]).
     Searched,
-    /// The first search's answer was doubted and the second search ran (its answer kept only
-    /// when it keeps the cut).
+    /// The first search's answer was doubted and the second search's answer keeps the cut.
     SearchedAgain,
+    /// Both searches' answers broke the cut and [`FAR_SLIDE_GRID`]'s shifts of the first one
+    /// were searched (their answer kept only when it keeps the cut, else the first search's).
+    SlidFar,
 }
 
 /// A plane refinement's answer and how it was reached.
@@ -498,6 +500,19 @@ pub const SECOND_SEARCH_REFINED_SHIFTS: usize = 3;
 /// cost (the first search's ranking), 3rd at 50 %, and first by the full cost with the cut.
 pub const SECOND_SEARCH_SLIDE_SHORTLIST: usize = 64;
 
+/// The shifts of the first search's answer tried when both searches' answers break the cut
+/// ([`CUT_DOUBT`]): as far as the protocol's translations reach (0.5 each way), twice
+/// [`SLIDE_GRID`]'s radius at its step of 0.1. Along long shapes cut at both ends the
+/// searches' answers keep the rotation within a few degrees but slide 0.2-0.9, and from the
+/// true rotation a translation 0.2-0.45 off slides too (seeds 15000076, 17000026, 17000059,
+/// 17000188: `pose/examples/pose_wide.rs`).
+pub const FAR_SLIDE_GRID: rcp_geom::ShiftGrid = rcp_geom::ShiftGrid {
+    radius: 1.0,
+    steps: 10,
+    sample_points: SLIDE_GRID.sample_points,
+    starts: SECOND_SEARCH_SLIDE_SHORTLIST,
+};
+
 /// How far (degrees) a candidate's rotation may lie from the best one's for the visibility
 /// cost to rank it ([`VISIBILITY_WEIGHT`]): it settles translations, not turns.
 pub const VISIBILITY_TURN_DEG: f64 = 5.0;
@@ -582,7 +597,9 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// cost, [`visibility::Hulls::uncut`], over [`CUT_DOUBT`]), a second search ranks every pose
 /// by the trimmed cost plus [`CUT_WEIGHT`] times the cut cost, and adds the protocol grid's
 /// rotations with their best shifts ([`SECOND_SEARCH_SHIFTS`]) and the best one's slides;
-/// its answer replaces the first only if it keeps the one cut (under [`CUT_DOUBT`]).
+/// its answer replaces the first only if it keeps the one cut (under [`CUT_DOUBT`]). When it
+/// does not, the first answer's shifts of [`FAR_SLIDE_GRID`] (twice as far) are refined and
+/// ranked alike, and their answer replaces the first under the same condition.
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -597,8 +614,9 @@ pub fn refine_with_plane_icp(
 /// those with its [`SLIDE_GRID`] shifts and the first start with its [`NETWORK_SHIFTS`]; the
 /// lowest trimmed alignment cost within `range_deg` (the first start, unrefined, included)
 /// and the visibility cost among the answers near it decide, and the [`POLISH_KEEP`] fit
-/// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again, and replaced when
-/// that search finds an answer under the doubt. Runs in the pair's
+/// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again, then slid farther
+/// when that search's answer is doubted too, and replaced by the first answer under the
+/// doubt ([`SearchPath`]). Runs in the pair's
 /// [`InputFrame`], where its distances and shifts are the protocol's.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
@@ -688,13 +706,20 @@ fn refine_onto(
     // the doubt, and the cut cost then misleads: only an answer that keeps the one cut
     // replaces the first search's.
     let second = second_search(&clouds, &hulls, &first, range_deg);
+    if check.uncut(&second) <= CUT_DOUBT {
+        return Ok(Refined {
+            pose: second,
+            path: SearchPath::SearchedAgain,
+        });
+    }
+    let far = far_slide_search(&clouds, &hulls, &first.answer, range_deg);
     Ok(Refined {
-        pose: if check.uncut(&second) <= CUT_DOUBT {
-            second
+        pose: if check.uncut(&far) <= CUT_DOUBT {
+            far
         } else {
             first.answer
         },
-        path: SearchPath::SearchedAgain,
+        path: SearchPath::SlidFar,
     })
 }
 
@@ -935,60 +960,108 @@ fn first_search(
     })
 }
 
+/// The cost by which the searches after a doubted answer ([`CUT_DOUBT`]) rank poses: the
+/// trimmed cost plus [`CUT_WEIGHT`] times the cut cost along [`visibility::cut_directions`].
+struct CutRanking<'c, 'a> {
+    clouds: &'c Clouds<'a>,
+    cut_hulls: visibility::Hulls<'c>,
+}
+
+impl<'c, 'a> CutRanking<'c, 'a> {
+    fn new(clouds: &'c Clouds<'a>) -> Self {
+        Self {
+            clouds,
+            cut_hulls: clouds.hulls(visibility::cut_directions()),
+        }
+    }
+
+    fn cost(&self, t: &RigidTransform) -> f32 {
+        self.clouds.cost(t) + CUT_WEIGHT * self.cut_hulls.uncut(t)
+    }
+
+    /// A search ICP fitting the nearest [`SECOND_SEARCH_KEEP`] share, and its cost.
+    fn refine(&self, start: &RigidTransform) -> (RigidTransform, f32) {
+        let r = self.clouds.search_icp(*start, SECOND_SEARCH_KEEP);
+        (r, self.cost(&r))
+    }
+
+    /// The `count` shifts of `pose` by `grid` that place the source best: first by the
+    /// trimmed cost of a subsample (the grid's shortlist), then by this cost.
+    fn shifts(
+        &self,
+        pose: &RigidTransform,
+        grid: &rcp_geom::ShiftGrid,
+        count: usize,
+    ) -> impl Iterator<Item = RigidTransform> + use<> {
+        let clouds = self.clouds;
+        let mut shortlist: Vec<(RigidTransform, f32)> =
+            rcp_geom::best_shifts(clouds.src, clouds.target, pose, grid, RANKING_KEEP)
+                .into_iter()
+                .map(|t| (t, self.cost(&t)))
+                .collect();
+        shortlist.sort_by(|a, b| a.1.total_cmp(&b.1));
+        shortlist.truncate(count);
+        shortlist.into_iter().map(|(t, _)| t)
+    }
+}
+
 /// The search that follows a doubted answer ([`CUT_DOUBT`]): every candidate of the first
-/// search and its answer ranked again by the trimmed cost plus [`CUT_WEIGHT`] times the cut
-/// cost; each [`PROTOCOL_GRID_DEG`] start and its best [`SECOND_SEARCH_SHIFTS`] refined by a
-/// [`SECOND_SEARCH_KEEP`] fit; the best of all with its best [`SLIDE_GRID`] shifts (from a
-/// shortlist of [`SECOND_SEARCH_SLIDE_SHORTLIST`]); settled ([`settle`]).
+/// search and its answer ranked again by [`CutRanking`]; each [`PROTOCOL_GRID_DEG`] start and
+/// its best [`SECOND_SEARCH_SHIFTS`] refined by a [`SECOND_SEARCH_KEEP`] fit; the best of all
+/// with its best [`SLIDE_GRID`] shifts (from a shortlist of [`SECOND_SEARCH_SLIDE_SHORTLIST`]);
+/// settled ([`settle`]).
 fn second_search(
     clouds: &Clouds,
     hulls: &visibility::Hulls,
     first: &FirstSearch,
     range_deg: f64,
 ) -> RigidTransform {
-    let (src, target) = (clouds.src, clouds.target);
-    let cut_hulls = clouds.hulls(visibility::cut_directions());
-    let cost = |t: &RigidTransform| clouds.cost(t) + CUT_WEIGHT * cut_hulls.uncut(t);
-    let refine = |s: &RigidTransform| {
-        let r = clouds.search_icp(*s, SECOND_SEARCH_KEEP);
-        (r, cost(&r))
-    };
-    // the `count` shifts of `pose` by `grid` that place the source best: first by the trimmed
-    // cost of a subsample (the grid's shortlist), then by the full cost
-    let shifts = |pose: &RigidTransform, grid: &rcp_geom::ShiftGrid, count: usize| {
-        let mut shortlist: Vec<(RigidTransform, f32)> =
-            rcp_geom::best_shifts(src, target, pose, grid, RANKING_KEEP)
-                .into_iter()
-                .map(|t| (t, cost(&t)))
-                .collect();
-        shortlist.sort_by(|a, b| a.1.total_cmp(&b.1));
-        shortlist.truncate(count);
-        shortlist.into_iter().map(|(t, _)| t)
-    };
+    let ranking = CutRanking::new(clouds);
     let mut candidates: Vec<(RigidTransform, f32)> = first
         .candidates
         .par_iter()
         .map(|(t, _)| *t)
         .chain(rayon::iter::once(first.answer))
-        .map(|t| (t, cost(&t)))
+        .map(|t| (t, ranking.cost(&t)))
         .collect();
     let grid_starts: Vec<RigidTransform> = first
         .protocol_grid
         .par_iter()
         .flat_map_iter(|s| {
-            shifts(s, &SECOND_SEARCH_SHIFTS, SECOND_SEARCH_REFINED_SHIFTS)
+            ranking
+                .shifts(s, &SECOND_SEARCH_SHIFTS, SECOND_SEARCH_REFINED_SHIFTS)
                 .chain(std::iter::once(*s))
         })
         .collect();
-    candidates.par_extend(grid_starts.par_iter().map(refine));
+    candidates.par_extend(grid_starts.par_iter().map(|s| ranking.refine(s)));
     let best = lowest_cost_in_range(&candidates, range_deg).expect("the answer is a candidate");
     let slide_shortlist = rcp_geom::ShiftGrid {
         starts: SECOND_SEARCH_SLIDE_SHORTLIST,
         ..SLIDE_GRID
     };
-    let slides: Vec<RigidTransform> =
-        shifts(&candidates[best].0, &slide_shortlist, SLIDE_GRID.starts).collect();
-    candidates.par_extend(slides.par_iter().map(refine));
+    let slides: Vec<RigidTransform> = ranking
+        .shifts(&candidates[best].0, &slide_shortlist, SLIDE_GRID.starts)
+        .collect();
+    candidates.par_extend(slides.par_iter().map(|s| ranking.refine(s)));
+    settle(clouds, hulls, &candidates, range_deg)
+}
+
+/// The search that follows when the second search's answer breaks the cut too: the first
+/// search's `answer` and its best [`FAR_SLIDE_GRID`] shifts (the [`SLIDE_GRID`]`.starts` best
+/// by [`CutRanking`] of a shortlist of [`SECOND_SEARCH_SLIDE_SHORTLIST`]), each refined by a
+/// [`SECOND_SEARCH_KEEP`] fit, settled ([`settle`]).
+fn far_slide_search(
+    clouds: &Clouds,
+    hulls: &visibility::Hulls,
+    answer: &RigidTransform,
+    range_deg: f64,
+) -> RigidTransform {
+    let ranking = CutRanking::new(clouds);
+    let slides: Vec<RigidTransform> = ranking
+        .shifts(answer, &FAR_SLIDE_GRID, SLIDE_GRID.starts)
+        .collect();
+    let mut candidates = vec![(*answer, ranking.cost(answer))];
+    candidates.par_extend(slides.par_iter().map(|s| ranking.refine(s)));
     settle(clouds, hulls, &candidates, range_deg)
 }
 
@@ -1499,5 +1572,36 @@ mod tests {
         assert!(clouds.check_hulls().uncut(&second) <= CUT_DOUBT);
         let served = refine_with_plane_icp(&p.src, &p.tgt, &identity[0], range).unwrap();
         assert_eq!(served, second);
+    }
+
+    /// Validation pair 17000026 (of a split used for choices), from ICP's pose: the shape is
+    /// turned 9 deg, and both searches end slid about 0.6 along it, breaking the one cut; the
+    /// shifts of [`FAR_SLIDE_GRID`] reach the true pose.
+    #[test]
+    fn answers_slid_beyond_the_second_searchs_reach_are_brought_back_by_far_slides() {
+        let p = generate_pose_pair(ShapeSplit::Validation, 17_000_026);
+        let truth = crate::train::transform_of(&p).unwrap();
+        let icp = rcp_geom::icp(&p.src, &p.tgt, &rcp_geom::IcpParams::default())
+            .unwrap()
+            .transform;
+        let target = rcp_geom::IcpTarget::new(&p.tgt, true);
+        let clouds = Clouds::new(&p.src, &target, 1).unwrap();
+        let hulls = clouds.hulls(visibility::hull_directions());
+        let range = default_rotation_range_deg();
+        let first =
+            first_search(&clouds, &hulls, &[icp], clouds.refine_all(&[icp]), range).unwrap();
+        let slid = truth.inverse().compose(&first.answer).translation.norm();
+        assert!(slid > 0.3, "the case needs far slides: {slid} off");
+        assert!(clouds.check_hulls().uncut(&first.answer) > CUT_DOUBT);
+        let second = second_search(&clouds, &hulls, &first, range);
+        assert!(clouds.check_hulls().uncut(&second) > CUT_DOUBT);
+        let far = far_slide_search(&clouds, &hulls, &first.answer, range);
+        assert_lands_on(&truth, &far, 1.0);
+        assert!(clouds.check_hulls().uncut(&far) <= CUT_DOUBT);
+        let served =
+            refine_with_plane_icp_searched_from(&p.src, &p.tgt, &[icp], range, SearchOptions::FULL)
+                .unwrap();
+        assert_eq!(served.path, SearchPath::SlidFar);
+        assert_eq!(served.pose, far);
     }
 }
