@@ -10,8 +10,10 @@
 //!   7-iteration pose and ICP's on a 2048-point validation pair (`plane-served`, whose answer
 //!   the first search settles), and from the identity on a training pair whose first answer is
 //!   doubted, so the second search runs too (`plane-doubted`), and from ICP's pose on a
-//!   validation pair whose second answer is doubted too, so the far slides run as well
-//!   (`plane-slid-far`); the first two again with the search's
+//!   validation pair whose second answer is doubted too, so the far slides run as well, and
+//!   on a depth-camera view, where they run in vain, each with the far slides and without
+//!   (`plane-slid-far`, `plane-slid-no-far`, `plane-view-far`, `plane-view-no-far`); the first
+//!   two again with the search's
 //!   ICPs on every fourth source point (`rcpd --pose-search-stride 4`: `plane-stride4`,
 //!   `plane-doubted-stride4`). `plane-served` and `plane-doubted` run the whole search,
 //!   as `rcpd --pose-early-accept false` does; on validation pair 3000002, whose two starts
@@ -32,7 +34,11 @@ use rcp_pose::estimator::{
     SearchOptions, default_rotation_range_deg, refine_with_plane_icp_from,
     refine_with_plane_icp_searched_from, refine_with_plane_icp_thinned_from,
 };
-use rcp_sim::{SceneKind, ShapeSplit, generate_flow_sample, generate_pose_pair, sample_points};
+use rcp_sim::pose::Crop;
+use rcp_sim::{
+    PoseConfig, SceneKind, ShapeSplit, SimConfig, generate_flow_sample, generate_pose_detail,
+    generate_pose_pair, sample_points,
+};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -151,22 +157,39 @@ fn pose(c: &mut Criterion) {
         })
     });
     // validation pair 17000026 from ICP's pose: both searches end slid along the shape and
-    // break the cut, so the far slides run too (the estimator's test
-    // `answers_slid_beyond_the_second_searchs_reach_are_brought_back_by_far_slides`)
+    // break the cut, so the far slides run too and bring it back (the estimator's test
+    // `answers_slid_beyond_the_second_searchs_reach_are_brought_back_by_far_slides`); and
+    // validation pair 3000021 cut as a depth camera sees it, from ICP's pose: every answer
+    // breaks the cut, so the far slides run in vain (`a_second_answer_that_breaks_the_cut_too_
+    // does_not_replace_the_first`; 714 of the 2048 points seen from the source's camera).
+    // Each with `--pose-far-slides true` and `false`.
     let slid = generate_pose_pair(ShapeSplit::Validation, 17_000_026);
-    let slid_start = [icp(&slid.src, &slid.tgt, &IcpParams::default())
-        .expect("ICP's pose")
-        .transform];
-    g.bench_function("plane-slid-far/2048", |b| {
-        b.iter(|| {
-            black_box(refine_with_plane_icp_from(
-                &slid.src,
-                &slid.tgt,
-                &slid_start,
-                range,
-            ))
-        })
-    });
+    let view_cfg = SimConfig {
+        pose: PoseConfig {
+            crop: Crop::View,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let view = generate_pose_detail(ShapeSplit::Validation, 3_000_021, &view_cfg).pair;
+    let without = SearchOptions {
+        far_slides: false,
+        ..SearchOptions::FULL
+    };
+    for (name, pair) in [("plane-slid", &slid), ("plane-view", &view)] {
+        let start = [icp(&pair.src, &pair.tgt, &IcpParams::default())
+            .expect("ICP's pose")
+            .transform];
+        for (far, search) in [("far", SearchOptions::FULL), ("no-far", without)] {
+            g.bench_function(format!("{name}-{far}/2048"), |b| {
+                b.iter(|| {
+                    black_box(refine_with_plane_icp_searched_from(
+                        &pair.src, &pair.tgt, &start, range, search,
+                    ))
+                })
+            });
+        }
+    }
     // `rcpd --pose-early-accept`: a pair whose two starts agree, answered without the search
     // (the default) and with it
     let agreeing = generate_pose_pair(ShapeSplit::Validation, 3_000_002);

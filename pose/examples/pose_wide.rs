@@ -10,11 +10,12 @@
 //!   shift grid's cells (64 and 256 points, with and without suppressing near cells);
 //! - `SLIDE=1` instead: the served pose's shifts up to RADIUS (1.0) at step 0.1, SHORTLIST (64)
 //!   by a 128-point subsample, the REFINE (20) best by the trimmed cost plus the cut cost fitted
-//!   by a 60 % fit, the best polished: the experiment behind `FAR_SLIDE_GRID`. Since that
-//!   search is served, a pair it brings back is no longer doubted here.
+//!   by a 60 % fit, the best polished: the experiment behind `FAR_SLIDE_GRID`.
 //!
-//! Session 16 ran it on the session-15 refinement (`runs/eval-s16/diag/`). Environment:
-//! LEVELS (5), SHIFTS (2), STRIDE (4), TOP (12), SKEEP (0.5, the support fit's share).
+//! Session 16 ran it on the session-15 refinement (`runs/eval-s16/diag/`); `FAR=0` serves
+//! without the far slides, as that refinement did (otherwise a pair they bring back is no
+//! longer doubted here). Environment: LEVELS (5), SHIFTS (2), STRIDE (4), TOP (12), SKEEP
+//! (0.5, the support fit's share), FAR (1).
 //! cargo build --release -p rcp-pose --example pose_wide; target/release/examples/pose_wide SEED...
 use rayon::prelude::*;
 use rcp_geom::{IcpTarget, KnnIndex, RigidTransform, ShiftGrid, best_shifts, trimmed_icp};
@@ -124,8 +125,9 @@ fn main() -> anyhow::Result<()> {
         env("STRIDE", 4),
         env("TOP", 12),
     );
-    let est =
+    let mut est =
         RcpPoseEstimator::from_safetensors(std::path::Path::new("weights/rcp-pose.safetensors"))?;
+    est.set_far_slides(std::env::var("FAR").map_or(true, |v| v != "0"));
     let angles: Vec<f64> = (0..levels)
         .map(|i| -45.0 + 90.0 * i as f64 / (levels - 1) as f64)
         .collect();

@@ -20,7 +20,8 @@ pub struct RcpPoseEstimator {
     mode: Mode,
     /// Per-axis rotation range of [`RcpPoseEstimator::pose_refined_by_plane_icp`]'s answers.
     rotation_range_deg: f64,
-    /// [`RcpPoseEstimator::set_search_stride`] and [`RcpPoseEstimator::set_early_accept`].
+    /// [`RcpPoseEstimator::set_search_stride`], [`RcpPoseEstimator::set_early_accept`] and
+    /// [`RcpPoseEstimator::set_far_slides`].
     search: SearchOptions,
 }
 
@@ -122,6 +123,13 @@ impl RcpPoseEstimator {
     /// ([`SearchOptions::early_accept`], on by default).
     pub fn set_early_accept(&mut self, on: bool) {
         self.search.early_accept = on;
+    }
+
+    /// Whether [`RcpPoseEstimator::pose_refined_by_plane_icp`] slides the first search's
+    /// answer farther when both searches' answers break the cut ([`SearchOptions::far_slides`],
+    /// on by default).
+    pub fn set_far_slides(&mut self, on: bool) {
+        self.search.far_slides = on;
     }
 
     /// How [`RcpPoseEstimator::pose_refined_by_plane_icp`] searches.
@@ -313,6 +321,11 @@ pub struct SearchOptions {
     /// and keep the one cut ([`CUT_DOUBT`]), and the probe does not land elsewhere as cheaply
     /// ([`PROBE_MARGIN`]), the lower-cost one is the answer and the search does not run.
     pub early_accept: bool,
+    /// When the second search's answer breaks the cut too, the first search's answer is
+    /// shifted by [`FAR_SLIDE_GRID`] and refined again (its answer kept only when it keeps
+    /// the cut and costs no more, [`SearchPath::SlidFar`]). Crops not cut by one plane (a
+    /// depth camera's views) break the cut even at the true pose and pay for it in vain.
+    pub far_slides: bool,
 }
 
 impl SearchOptions {
@@ -320,12 +333,14 @@ impl SearchOptions {
     pub const SERVED: Self = Self {
         stride: 1,
         early_accept: true,
+        far_slides: true,
     };
 
-    /// The whole search, always, on the whole source.
+    /// The whole search, always, on the whole source, far slides included.
     pub const FULL: Self = Self {
         stride: 1,
         early_accept: false,
+        far_slides: true,
     };
 }
 
@@ -337,11 +352,16 @@ pub enum SearchPath {
     Agreed,
     /// The first search's answer kept the cut ([`CUT_DOUBT`]).
     Searched,
-    /// The first search's answer was doubted and the second search's answer keeps the cut.
+    /// The first search's answer was doubted, and the second search's answer, which keeps
+    /// the cut, replaced it. (Until session 15 this also named the two cases below.)
     SearchedAgain,
-    /// Both searches' answers broke the cut and [`FAR_SLIDE_GRID`]'s shifts of the first one
-    /// were searched (their answer kept only when it keeps the cut, else the first search's).
+    /// Both searches' answers broke the cut, and the answer of [`FAR_SLIDE_GRID`]'s shifts of
+    /// the first one, which keeps the cut and costs no more, replaced it
+    /// ([`SearchOptions::far_slides`]).
     SlidFar,
+    /// Both searches ran (and the far slides, when on), and no later answer replaced the
+    /// first search's, which breaks the cut: what depth-camera views mostly get.
+    StillDoubted,
 }
 
 /// A plane refinement's answer and how it was reached.
@@ -501,8 +521,8 @@ pub const SECOND_SEARCH_REFINED_SHIFTS: usize = 3;
 pub const SECOND_SEARCH_SLIDE_SHORTLIST: usize = 64;
 
 /// The shifts of the first search's answer tried when both searches' answers break the cut
-/// ([`CUT_DOUBT`]): as far as the protocol's translations reach (0.5 each way), twice
-/// [`SLIDE_GRID`]'s radius at its step of 0.1. Along long shapes cut at both ends the
+/// ([`CUT_DOUBT`], [`SearchOptions::far_slides`]): up to 1.0 each way, twice
+/// [`SLIDE_GRID`]'s radius, at its step of 0.1. Along long shapes cut at both ends the
 /// searches' answers keep the rotation within a few degrees but slide 0.2-0.9, and from the
 /// true rotation a translation 0.2-0.45 off slides too (seeds 15000076, 17000026, 17000059,
 /// 17000188: `pose/examples/pose_wide.rs`).
@@ -599,7 +619,8 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// rotations with their best shifts ([`SECOND_SEARCH_SHIFTS`]) and the best one's slides;
 /// its answer replaces the first only if it keeps the one cut (under [`CUT_DOUBT`]). When it
 /// does not, the first answer's shifts of [`FAR_SLIDE_GRID`] (twice as far) are refined and
-/// ranked alike, and their answer replaces the first under the same condition.
+/// ranked alike, and their answer replaces the first when it keeps the cut at no higher
+/// trimmed cost.
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -615,8 +636,8 @@ pub fn refine_with_plane_icp(
 /// lowest trimmed alignment cost within `range_deg` (the first start, unrefined, included)
 /// and the visibility cost among the answers near it decide, and the [`POLISH_KEEP`] fit
 /// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again, then slid farther
-/// when that search's answer is doubted too, and replaced by the first answer under the
-/// doubt ([`SearchPath`]). Runs in the pair's
+/// when that search's answer is doubted too, and replaced by the first of those two answers
+/// that keeps the cut ([`SearchPath`]). Runs in the pair's
 /// [`InputFrame`], where its distances and shifts are the protocol's.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
@@ -705,21 +726,26 @@ fn refine_onto(
     // Clouds not cut by one plane each (a range sensor's views) leave even the true pose over
     // the doubt, and the cut cost then misleads: only an answer that keeps the one cut
     // replaces the first search's.
-    let second = second_search(&clouds, &hulls, &first, range_deg);
+    let ranking = CutRanking::new(&clouds);
+    let second = second_search(&clouds, &hulls, &ranking, &first, range_deg);
     if check.uncut(&second) <= CUT_DOUBT {
         return Ok(Refined {
             pose: second,
             path: SearchPath::SearchedAgain,
         });
     }
-    let far = far_slide_search(&clouds, &hulls, &first.answer, range_deg);
+    if search.far_slides {
+        let far = far_slide_search(&clouds, &hulls, &ranking, &first.answer, range_deg);
+        if far_answer_holds(&clouds, &check, &far, &first.answer) {
+            return Ok(Refined {
+                pose: far,
+                path: SearchPath::SlidFar,
+            });
+        }
+    }
     Ok(Refined {
-        pose: if check.uncut(&far) <= CUT_DOUBT {
-            far
-        } else {
-            first.answer
-        },
-        path: SearchPath::SlidFar,
+        pose: first.answer,
+        path: SearchPath::StillDoubted,
     })
 }
 
@@ -1013,10 +1039,10 @@ impl<'c, 'a> CutRanking<'c, 'a> {
 fn second_search(
     clouds: &Clouds,
     hulls: &visibility::Hulls,
+    ranking: &CutRanking,
     first: &FirstSearch,
     range_deg: f64,
 ) -> RigidTransform {
-    let ranking = CutRanking::new(clouds);
     let mut candidates: Vec<(RigidTransform, f32)> = first
         .candidates
         .par_iter()
@@ -1053,16 +1079,30 @@ fn second_search(
 fn far_slide_search(
     clouds: &Clouds,
     hulls: &visibility::Hulls,
+    ranking: &CutRanking,
     answer: &RigidTransform,
     range_deg: f64,
 ) -> RigidTransform {
-    let ranking = CutRanking::new(clouds);
     let slides: Vec<RigidTransform> = ranking
         .shifts(answer, &FAR_SLIDE_GRID, SLIDE_GRID.starts)
         .collect();
     let mut candidates = vec![(*answer, ranking.cost(answer))];
     candidates.par_extend(slides.par_iter().map(|s| ranking.refine(s)));
     settle(clouds, hulls, &candidates, range_deg)
+}
+
+/// Whether the far slides' answer `far` replaces the first search's `first`: it keeps the one
+/// cut (`check`, [`CUT_DOUBT`]) and its trimmed cost ([`RANKING_KEEP`]) is no higher. The
+/// slides it is for are search failures, whose true pose costs less than the slid answer; a
+/// far answer that keeps the cut only by costing more traded a slide for a turn (15000128:
+/// 2.29 deg / 0.196 became 5.39 deg / 0.047 without this condition).
+fn far_answer_holds(
+    clouds: &Clouds,
+    check: &visibility::Hulls,
+    far: &RigidTransform,
+    first: &RigidTransform,
+) -> bool {
+    check.uncut(far) <= CUT_DOUBT && clouds.cost(far) <= clouds.cost(first)
 }
 
 /// The answer among `candidates` (pose, cost): the lowest cost within `range_deg`
@@ -1511,7 +1551,7 @@ mod tests {
     /// Validation pair 3000021 cut as a depth camera sees it (`rcp-sim pose --crop view`):
     /// even the right answer leaves the points one view lacks around its outline, not beyond
     /// one plane, so it is doubted; the second search's answer, 19 deg off and still doubted,
-    /// must not replace it.
+    /// must not replace it, nor the far slides' answer, which breaks the cut too.
     #[test]
     fn a_second_answer_that_breaks_the_cut_too_does_not_replace_the_first() {
         let cfg = rcp_sim::SimConfig {
@@ -1534,12 +1574,23 @@ mod tests {
         let first =
             first_search(&clouds, &hulls, &[icp], clouds.refine_all(&[icp]), range).unwrap();
         assert!(clouds.check_hulls().uncut(&first.answer) > CUT_DOUBT);
-        let second = second_search(&clouds, &hulls, &first, range);
+        let ranking = CutRanking::new(&clouds);
+        let second = second_search(&clouds, &hulls, &ranking, &first, range);
         assert!(clouds.check_hulls().uncut(&second) > CUT_DOUBT);
         assert!(truth.inverse().compose(&second).angle_degrees() > 10.0);
-        let served = refine_with_plane_icp(&pair.src, &pair.tgt, &icp, range).unwrap();
-        assert_eq!(served, first.answer);
-        assert!(truth.inverse().compose(&served).angle_degrees() < 2.0);
+        let far = far_slide_search(&clouds, &hulls, &ranking, &first.answer, range);
+        assert!(clouds.check_hulls().uncut(&far) > CUT_DOUBT);
+        let served = refine_with_plane_icp_searched_from(
+            &pair.src,
+            &pair.tgt,
+            &[icp],
+            range,
+            SearchOptions::FULL,
+        )
+        .unwrap();
+        assert_eq!(served.path, SearchPath::StillDoubted);
+        assert_eq!(served.pose, first.answer);
+        assert!(truth.inverse().compose(&served.pose).angle_degrees() < 2.0);
     }
 
     /// Training pair 706 from the identity: the first search settles 0.32 along the shape,
@@ -1566,7 +1617,8 @@ mod tests {
         assert!(slid > 0.1, "the case needs the second search: {slid} off");
         let doubt = clouds.check_hulls().uncut(&first.answer);
         assert!(doubt > CUT_DOUBT, "{doubt}");
-        let second = second_search(&clouds, &hulls, &first, range);
+        let ranking = CutRanking::new(&clouds);
+        let second = second_search(&clouds, &hulls, &ranking, &first, range);
         assert_lands_on(&truth, &second, 1.0);
         // it keeps the one cut, so it replaces the first answer
         assert!(clouds.check_hulls().uncut(&second) <= CUT_DOUBT);
@@ -1580,6 +1632,7 @@ mod tests {
     #[test]
     fn answers_slid_beyond_the_second_searchs_reach_are_brought_back_by_far_slides() {
         let p = generate_pose_pair(ShapeSplit::Validation, 17_000_026);
+        assert!(InputFrame::for_source(&p.src).is_identity());
         let truth = crate::train::transform_of(&p).unwrap();
         let icp = rcp_geom::icp(&p.src, &p.tgt, &rcp_geom::IcpParams::default())
             .unwrap()
@@ -1593,9 +1646,10 @@ mod tests {
         let slid = truth.inverse().compose(&first.answer).translation.norm();
         assert!(slid > 0.3, "the case needs far slides: {slid} off");
         assert!(clouds.check_hulls().uncut(&first.answer) > CUT_DOUBT);
-        let second = second_search(&clouds, &hulls, &first, range);
+        let ranking = CutRanking::new(&clouds);
+        let second = second_search(&clouds, &hulls, &ranking, &first, range);
         assert!(clouds.check_hulls().uncut(&second) > CUT_DOUBT);
-        let far = far_slide_search(&clouds, &hulls, &first.answer, range);
+        let far = far_slide_search(&clouds, &hulls, &ranking, &first.answer, range);
         assert_lands_on(&truth, &far, 1.0);
         assert!(clouds.check_hulls().uncut(&far) <= CUT_DOUBT);
         let served =
@@ -1603,5 +1657,13 @@ mod tests {
                 .unwrap();
         assert_eq!(served.path, SearchPath::SlidFar);
         assert_eq!(served.pose, far);
+        let without = SearchOptions {
+            far_slides: false,
+            ..SearchOptions::FULL
+        };
+        let served =
+            refine_with_plane_icp_searched_from(&p.src, &p.tgt, &[icp], range, without).unwrap();
+        assert_eq!(served.path, SearchPath::StillDoubted);
+        assert_eq!(served.pose, first.answer);
     }
 }

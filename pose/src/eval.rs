@@ -75,8 +75,9 @@ pub struct PairResult {
     /// the model's pose refined by ICP (`--refine-icp`), and the time of model + ICP
     pub refined: Option<PairErrors>,
     pub refined_ms: Option<f64>,
-    /// with `--refine-plane`: the part of the refinement that answered (the two starts
-    /// agreed, the search, or the search run again)
+    /// with `--refine-plane`: the part of the refinement that answered (`SearchPath`: the two
+    /// starts agreed, the first search, the second search, the far slides, or none of the
+    /// later ones and the first search's answer still doubted)
     pub refined_path: Option<SearchPath>,
     /// with `--refine-plane`: the same refinement started from ICP's pose instead (what the
     /// network contributes), and the time of ICP + refinement
@@ -111,6 +112,8 @@ pub struct EvalReport {
     /// whether the plane refinement accepted two agreeing starts without its search
     /// (`--early-accept`)
     pub early_accept: bool,
+    /// whether the plane refinement slid doubted answers farther (`--far-slides`)
+    pub far_slides: bool,
     /// with `--refine-plane`: how many pairs the two agreeing starts answered
     pub agreed_pairs: Option<usize>,
     /// `--refine-plane`: the refinement started from ICP's pose
@@ -312,6 +315,7 @@ pub fn evaluate_with(
         refinement: opts.refine,
         search_stride: est.search_stride(),
         early_accept: est.search_options().early_accept,
+        far_slides: est.search_options().far_slides,
         agreed_pairs: plane.then(|| {
             results
                 .iter()
@@ -385,6 +389,9 @@ pub fn format_table(r: &EvalReport) -> String {
                 }
                 if !r.early_accept {
                     how.push("--pose-early-accept false".to_string());
+                }
+                if !r.far_slides {
+                    how.push("--pose-far-slides false".to_string());
                 }
                 let agreed = match (r.early_accept, r.agreed_pairs) {
                     (true, Some(n)) => format!(
@@ -478,6 +485,10 @@ pub struct EvalPoseArgs {
     /// as `rcpd --pose-early-accept` (default true)
     #[arg(long, value_name = "BOOL")]
     pub early_accept: Option<bool>,
+    /// `--refine-plane` slides the first search's answer up to 1.0 when both searches' answers
+    /// break the crops' cut, as `rcpd --pose-far-slides` (default true)
+    #[arg(long, value_name = "BOOL")]
+    pub far_slides: Option<bool>,
     /// Diagnostic: replace the model's Kabsch confidences by the true overlap of each source
     /// point (needs the pairs' transforms); measures what better confidences would give
     #[arg(long)]
@@ -543,6 +554,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     if let Some(on) = args.early_accept {
         est.set_early_accept(on);
+    }
+    if let Some(on) = args.far_slides {
+        est.set_far_slides(on);
     }
     if let Some(on) = args.point_to_plane {
         est.set_point_to_plane(on);

@@ -168,6 +168,9 @@ pub struct EstimatorOptions {
     /// The plane refinement answers without its search when the network's start and ICP's
     /// agree and its probe does not object (`rcp_pose::estimator::SearchOptions::early_accept`).
     pub pose_early_accept: bool,
+    /// The plane refinement slides the first search's answer farther when both searches'
+    /// answers break the crops' cut (`rcp_pose::estimator::SearchOptions::far_slides`).
+    pub pose_far_slides: bool,
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
@@ -227,6 +230,7 @@ mod tests {
             pose_rotation_range_deg: 55.0,
             pose_search_stride: 1,
             pose_early_accept: true,
+            pose_far_slides: true,
             pose_second_start: None,
             icp: crate::icp::IcpSettings::default(),
         }

@@ -94,6 +94,14 @@ struct Args {
     /// search for every pair.
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pose_early_accept: bool,
+    /// `--pose-refine plane`: when both searches' answers break the crops' one cut, slide the
+    /// first answer up to 1.0 each way and refine again, keeping that answer only when it keeps
+    /// the cut at no higher cost. `true` (default): slides of 0.25-0.85 along long shapes
+    /// brought back (README, "Registration as served", step 9). `false`: for clouds not cut by
+    /// one plane (depth-camera views), which break the cut even at the true pose and would pay
+    /// for it in vain.
+    #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
+    pose_far_slides: bool,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
     /// pose, at twice the cost; `false`: the network's own start only. Default: what the pose
@@ -222,6 +230,7 @@ fn main() -> ExitCode {
             pose_rotation_range_deg: args.pose_rotation_range,
             pose_search_stride: usize::from(args.pose_search_stride),
             pose_early_accept: args.pose_early_accept,
+            pose_far_slides: args.pose_far_slides,
             pose_second_start: args.pose_second_start,
             icp: IcpSettings {
                 max_iterations: args.icp_max_iterations,
@@ -264,8 +273,11 @@ fn main() -> ExitCode {
                 .get_name(),
             if args.pose_refine == PoseRefine::Plane {
                 format!(
-                    " rotation_range={} search_stride={} early_accept={}",
-                    args.pose_rotation_range, args.pose_search_stride, args.pose_early_accept
+                    " rotation_range={} search_stride={} early_accept={} far_slides={}",
+                    args.pose_rotation_range,
+                    args.pose_search_stride,
+                    args.pose_early_accept,
+                    args.pose_far_slides
                 )
             } else {
                 String::new()

@@ -94,6 +94,7 @@ impl RcpEstimator {
                 source,
             })?;
         pose.set_early_accept(options.pose_early_accept);
+        pose.set_far_slides(options.pose_far_slides);
         Ok(Self {
             flow,
             pose,
@@ -231,6 +232,7 @@ mod tests {
                 pose_rotation_range_deg: rcp_pose::estimator::default_rotation_range_deg(),
                 pose_search_stride: 1,
                 pose_early_accept: true,
+                pose_far_slides: true,
                 pose_second_start: flag,
                 icp: crate::icp::IcpSettings::default(),
             })

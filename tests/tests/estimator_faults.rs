@@ -122,6 +122,7 @@ impl InProcess {
                 pose_rotation_range_deg: 55.0,
                 pose_search_stride: 1,
                 pose_early_accept: true,
+                pose_far_slides: true,
                 pose_second_start: None,
                 icp: IcpSettings::default(),
             },

@@ -419,39 +419,78 @@ fn rcpd_serves_poses_with_a_thinned_search_and_refuses_a_stride_out_of_range() {
     }
 }
 
+/// Starts rcpd (one worker) with `--FLAG VALUE` when `value` is given, checks that its ready
+/// line shows `key=VALUE` (`key=DEFAULT` without it), and sends validation pair `seed` as a
+/// pose request: the pose served and its error against the true motion (degrees, distance).
+fn pose_served_with(
+    flag: &str,
+    key: &str,
+    value: Option<&str>,
+    default: &str,
+    seed: u64,
+) -> (rcp_client::Pose, (f64, f64)) {
+    let shown = value.unwrap_or(default);
+    let service = unique_service(&format!("pose-{key}-{shown}"));
+    let mut args = vec!["--workers", "1"];
+    if let Some(v) = value {
+        args.extend([flag, v]);
+    }
+    let daemon = Daemon::start(&service, &args);
+    assert!(
+        daemon.log_text().contains(&format!("{key}={shown}")),
+        "ready line without {key}={shown}:\n{}",
+        daemon.log_text()
+    );
+    let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
+    let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, seed);
+    let m = pair.transform.expect("simulated pairs know their motion");
+    let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
+    let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
+    let error = pose_error(&pose.transform, &truth);
+    (pose, error)
+}
+
 /// A pair whose network start and ICP start agree is answered without the search by default
 /// and says so (`starts_agreed`, `early_accept=true` in the ready line); `--pose-early-accept
 /// false` shows in the ready line and runs the whole search for the same pair. Both answers
 /// land within 2 degrees and 0.01.
 #[test]
 fn rcpd_answers_agreeing_starts_without_the_search_unless_told_to_search_always() {
-    let served = |flag: Option<&str>| {
-        let early = flag.unwrap_or("true");
-        let service = unique_service(&format!("pose-early-{early}"));
-        let mut args = vec!["--workers", "1"];
-        if let Some(f) = flag {
-            args.extend(["--pose-early-accept", f]);
-        }
-        let daemon = Daemon::start(&service, &args);
-        assert!(
-            daemon.log_text().contains(&format!("early_accept={early}")),
-            "ready line without early_accept={early}:\n{}",
-            daemon.log_text()
+    for (value, agreed) in [(None, true), (Some("false"), false)] {
+        let (pose, (rot, off)) = pose_served_with(
+            "--pose-early-accept",
+            "early_accept",
+            value,
+            "true",
+            3_000_002,
         );
-        let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
-        let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, 3_000_002);
-        let m = pair.transform.expect("simulated pairs know their motion");
-        let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
-        let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
-        let (rot, off) = pose_error(&pose.transform, &truth);
         assert!(
             pose.refined && rot < 2.0 && off < 0.01,
-            "early accept {early}: {rot} deg, {off} off"
+            "early accept {value:?}: {rot} deg, {off} off"
         );
-        pose.starts_agreed
+        assert_eq!(pose.starts_agreed, agreed, "early accept {value:?}");
+    }
+}
+
+/// Validation pair 17000026, whose two searches both end slid about 0.6 along the shape: the
+/// default daemon (`far_slides=true` in its ready line) slides the answer farther and lands
+/// within 1 degree and 0.01; `--pose-far-slides false` shows in the ready line and serves the
+/// slid answer.
+#[test]
+fn rcpd_slides_twice_doubted_answers_farther_unless_told_not_to() {
+    let served = |value| {
+        let (pose, error) =
+            pose_served_with("--pose-far-slides", "far_slides", value, "true", 17_000_026);
+        assert!(pose.refined && !pose.starts_agreed);
+        error
     };
-    assert!(served(None), "the two starts of pair 3000002 agree");
-    assert!(!served(Some("false")), "the whole search ran");
+    let (rot, off) = served(None);
+    assert!(rot < 1.0 && off < 0.01, "far slides: {rot} deg, {off} off");
+    let (rot, off) = served(Some("false"));
+    assert!(
+        off > 0.3,
+        "without far slides the answer stays slid: {rot} deg, {off} off"
+    );
 }
 
 /// Degenerate clouds (every point the same, all points on one line, a flat grid) reach the
