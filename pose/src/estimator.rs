@@ -523,8 +523,8 @@ pub const SECOND_SEARCH_SLIDE_SHORTLIST: usize = 64;
 /// The shifts of the first search's answer tried when both searches' answers break the cut
 /// ([`CUT_DOUBT`], [`SearchOptions::far_slides`]): up to 1.0 each way, twice
 /// [`SLIDE_GRID`]'s radius, at its step of 0.1. Along long shapes cut at both ends the
-/// searches' answers keep the rotation within a few degrees but slide 0.2-0.9, and from the
-/// true rotation a translation 0.2-0.45 off slides too (seeds 15000076, 17000026, 17000059,
+/// searches' answers keep the rotation within a few degrees but slide 0.25-0.85, and from the
+/// true rotation a translation 0.22-0.46 off slides too (seeds 15000076, 17000026, 17000059,
 /// 17000188: `pose/examples/pose_wide.rs`).
 pub const FAR_SLIDE_GRID: rcp_geom::ShiftGrid = rcp_geom::ShiftGrid {
     radius: 1.0,
@@ -636,8 +636,9 @@ pub fn refine_with_plane_icp(
 /// lowest trimmed alignment cost within `range_deg` (the first start, unrefined, included)
 /// and the visibility cost among the answers near it decide, and the [`POLISH_KEEP`] fit
 /// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again, then slid farther
-/// when that search's answer is doubted too, and replaced by the first of those two answers
-/// that keeps the cut ([`SearchPath`]). Runs in the pair's
+/// when that search's answer is doubted too, and replaced by the second search's answer when
+/// it keeps the cut, else by the far slides' when it keeps the cut at no higher trimmed cost
+/// ([`SearchPath`]). Runs in the pair's
 /// [`InputFrame`], where its distances and shifts are the protocol's.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
@@ -667,7 +668,8 @@ pub fn refine_with_plane_icp_thinned_from(
 }
 
 /// [`refine_with_plane_icp_from`] as `search` says ([`SearchOptions`]: the stride of the
-/// search ICPs, and whether two agreeing starts are accepted without the search), with the
+/// search ICPs, whether two agreeing starts are accepted without the search, and whether
+/// twice-doubted answers are slid farther), with the
 /// part of the refinement that answered. A stride outside 1..=[`MAX_SEARCH_STRIDE`] is
 /// refused.
 pub fn refine_with_plane_icp_searched_from(
@@ -1138,7 +1140,7 @@ fn settle(
 impl RcpPoseEstimator {
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp_searched_from`] its pose
     /// and the pose of point-to-point ICP from identity (when ICP finds one), as
-    /// [`RcpPoseEstimator::search_options`] say (stride, early answer). Measured on two
+    /// [`RcpPoseEstimator::search_options`] say (stride, early answer, far slides). Measured on two
     /// selection splits of 30 pairs (seeds 3000000 and 5000000, 7 iterations), mean Error(R)
     /// with the single-axis restarts only (session 7): from the network's pose alone 2.07 and
     /// 2.81 deg, from ICP's alone 7.08 and 8.50, from both 1.64 and 1.66 (Error(t) 0.043 and
@@ -1622,8 +1624,16 @@ mod tests {
         assert_lands_on(&truth, &second, 1.0);
         // it keeps the one cut, so it replaces the first answer
         assert!(clouds.check_hulls().uncut(&second) <= CUT_DOUBT);
-        let served = refine_with_plane_icp(&p.src, &p.tgt, &identity[0], range).unwrap();
-        assert_eq!(served, second);
+        let served = refine_with_plane_icp_searched_from(
+            &p.src,
+            &p.tgt,
+            &identity,
+            range,
+            SearchOptions::FULL,
+        )
+        .unwrap();
+        assert_eq!(served.path, SearchPath::SearchedAgain);
+        assert_eq!(served.pose, second);
     }
 
     /// Validation pair 17000026 (of a split used for choices), from ICP's pose: the shape is
@@ -1663,6 +1673,52 @@ mod tests {
         };
         let served =
             refine_with_plane_icp_searched_from(&p.src, &p.tgt, &[icp], range, without).unwrap();
+        assert_eq!(served.path, SearchPath::StillDoubted);
+        assert_eq!(served.pose, first.answer);
+    }
+
+    /// Validation pair 15000128 (of a split used for choices) as served, from the network's
+    /// pose and ICP's: both searches' answers break the cut; the far slides find one that
+    /// keeps it but costs more (turned 5.4 deg from the truth instead of 2.3), so the first
+    /// answer stands ([`far_answer_holds`]), and the search on the same starts returns
+    /// exactly what it returns with the far slides off.
+    #[test]
+    fn a_far_answer_that_costs_more_than_the_first_does_not_replace_it() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../weights/rcp-pose.safetensors"
+        );
+        let est = RcpPoseEstimator::from_safetensors(Path::new(path)).unwrap();
+        assert!(est.search_options().far_slides, "on by default");
+        let p = generate_pose_pair(ShapeSplit::Validation, 15_000_128);
+        assert!(InputFrame::for_source(&p.src).is_identity());
+        let starts = [
+            est.pose(&p.src, &p.tgt, 7).unwrap(),
+            rcp_geom::icp(&p.src, &p.tgt, &rcp_geom::IcpParams::default())
+                .unwrap()
+                .transform,
+        ];
+        let target = rcp_geom::IcpTarget::new(&p.tgt, true);
+        let clouds = Clouds::new(&p.src, &target, 1).unwrap();
+        let hulls = clouds.hulls(visibility::hull_directions());
+        let check = clouds.check_hulls();
+        let range = default_rotation_range_deg();
+        let first =
+            first_search(&clouds, &hulls, &starts, clouds.refine_all(&starts), range).unwrap();
+        assert!(check.uncut(&first.answer) > CUT_DOUBT);
+        let ranking = CutRanking::new(&clouds);
+        let second = second_search(&clouds, &hulls, &ranking, &first, range);
+        assert!(check.uncut(&second) > CUT_DOUBT);
+        let far = far_slide_search(&clouds, &hulls, &ranking, &first.answer, range);
+        assert!(
+            check.uncut(&far) <= CUT_DOUBT,
+            "the far answer keeps the cut"
+        );
+        assert!(clouds.cost(&far) > clouds.cost(&first.answer));
+        assert!(!far_answer_holds(&clouds, &check, &far, &first.answer));
+        let served = est
+            .pose_refined_by_plane_icp_explained(&p.src, &p.tgt, 7)
+            .unwrap();
         assert_eq!(served.path, SearchPath::StillDoubted);
         assert_eq!(served.pose, first.answer);
     }

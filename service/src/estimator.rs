@@ -123,10 +123,12 @@ pub enum EstimatorKind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PoseRefine {
     /// Trimmed point-to-plane ICP from the network's pose, from point-to-point ICP's, from 12
-    /// single-axis turns of each and 26 grid turns of the network's, then from a grid of
-    /// shifts of the best, keeping the best-aligned result within the rotation range and
-    /// fitting it once more over the nearest 60 % of the points
-    /// (`rcp_pose::RcpPoseEstimator::pose_refined_by_plane_icp`).
+    /// single-axis turns of each and 27 rotations over the trained range, then from shifts of
+    /// the best and of the network's pose, keeping the best-aligned result within the
+    /// rotation range and fitting it once more over the nearest 60 % of the points; searched
+    /// again, and slid farther, when the answer breaks the crops' one cut
+    /// (`rcp_pose::RcpPoseEstimator::pose_refined_by_plane_icp`, README "Registration as
+    /// served").
     Plane,
     /// The network's pose as it is.
     None,

@@ -63,12 +63,14 @@ struct Args {
           value_parser = search_metres)]
     flow_refine_object_search: f32,
     /// What follows the registration network for `pose` requests with `--estimator rcp`:
-    /// `plane` runs trimmed point-to-plane ICP from its pose, from point-to-point ICP's, from
-    /// 12 single-axis turns of each and 26 grid turns of the network's, then from the best
-    /// shifts of a translation grid around the best, keeps the best-aligned result within
-    /// `--pose-rotation-range` and fits it once more over the nearest 60 % of the points;
-    /// `icp` refines it with plain
-    /// point-to-point ICP; `none` returns it as is.
+    /// `plane` (unless the two starts agree first: `--pose-early-accept`) runs trimmed
+    /// point-to-plane ICP from its pose, from point-to-point ICP's, from 12 single-axis turns
+    /// of each and 27 rotations over the trained range, then from the best shifts of the best
+    /// answer and of the network's pose, keeps the best-aligned result within
+    /// `--pose-rotation-range` and fits it once more over the nearest 60 % of the points; an
+    /// answer that breaks the crops' one cut is searched again, and slid farther when that
+    /// answer breaks it too (`--pose-far-slides`); `icp` refines it with plain point-to-point
+    /// ICP; `none` returns it as is (README, "Registration as served").
     #[arg(long, value_enum, default_value_t = PoseRefine::Plane)]
     pose_refine: PoseRefine,
     /// `--pose-refine plane` answers with a rotation within this many degrees about each axis
