@@ -1200,6 +1200,15 @@ mod tests {
     use rcp_sim::{ShapeSplit, generate_pose_pair};
 
     /// Asserts that `refined` lies under `max_deg` and 0.01 from `truth`.
+    /// The shipped pose weights.
+    fn shipped() -> RcpPoseEstimator {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../weights/rcp-pose.safetensors"
+        );
+        RcpPoseEstimator::from_safetensors(Path::new(path)).unwrap()
+    }
+
     fn assert_lands_on(truth: &RigidTransform, refined: &RigidTransform, max_deg: f64) {
         let off = truth.inverse().compose(refined);
         assert!(
@@ -1215,11 +1224,7 @@ mod tests {
     /// origin); in the frame the served pose lands as on the simulated pair.
     #[test]
     fn a_pair_far_away_and_ten_times_the_size_is_registered_in_the_trained_frame() {
-        let path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../weights/rcp-pose.safetensors"
-        );
-        let est = RcpPoseEstimator::from_safetensors(Path::new(path)).unwrap();
+        let est = shipped();
         let pair = generate_pose_pair(ShapeSplit::Validation, 3_000_000);
         let (scale, away) = (10.0, Vector3::new(30.0, -4.0, 1.0));
         let place = |points: &[[f32; 3]]| -> Vec<[f32; 3]> {
@@ -1326,11 +1331,7 @@ mod tests {
     /// the search runs and finds the true pose.
     #[test]
     fn two_starts_agreeing_on_a_symmetric_pose_are_overruled_by_the_probe() {
-        let path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../weights/rcp-pose.safetensors"
-        );
-        let est = RcpPoseEstimator::from_safetensors(Path::new(path)).unwrap();
+        let est = shipped();
         let pair = generate_pose_pair(ShapeSplit::Validation, 15_000_112);
         let truth = crate::train::transform_of(&pair).unwrap();
         let icp = rcp_geom::icp(&pair.src, &pair.tgt, &rcp_geom::IcpParams::default())
@@ -1684,11 +1685,7 @@ mod tests {
     /// exactly what it returns with the far slides off.
     #[test]
     fn a_far_answer_that_costs_more_than_the_first_does_not_replace_it() {
-        let path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../weights/rcp-pose.safetensors"
-        );
-        let est = RcpPoseEstimator::from_safetensors(Path::new(path)).unwrap();
+        let est = shipped();
         assert!(est.search_options().far_slides, "on by default");
         let p = generate_pose_pair(ShapeSplit::Validation, 15_000_128);
         assert!(InputFrame::for_source(&p.src).is_identity());
