@@ -1031,6 +1031,23 @@ impl<'c, 'a> CutRanking<'c, 'a> {
         shortlist.truncate(count);
         shortlist.into_iter().map(|(t, _)| t)
     }
+
+    /// [`CutRanking::shifts`] of `pose` from a shortlist of [`SECOND_SEARCH_SLIDE_SHORTLIST`]
+    /// cells of `grid`, the [`SLIDE_GRID`]`.starts` best each refined ([`CutRanking::refine`]):
+    /// the slides of both searches after a doubt.
+    fn refined_slides(
+        &self,
+        pose: &RigidTransform,
+        grid: &rcp_geom::ShiftGrid,
+    ) -> Vec<(RigidTransform, f32)> {
+        let shortlist = rcp_geom::ShiftGrid {
+            starts: SECOND_SEARCH_SLIDE_SHORTLIST,
+            ..*grid
+        };
+        let slides: Vec<RigidTransform> =
+            self.shifts(pose, &shortlist, SLIDE_GRID.starts).collect();
+        slides.par_iter().map(|s| self.refine(s)).collect()
+    }
 }
 
 /// The search that follows a doubted answer ([`CUT_DOUBT`]): every candidate of the first
@@ -1063,21 +1080,14 @@ fn second_search(
         .collect();
     candidates.par_extend(grid_starts.par_iter().map(|s| ranking.refine(s)));
     let best = lowest_cost_in_range(&candidates, range_deg).expect("the answer is a candidate");
-    let slide_shortlist = rcp_geom::ShiftGrid {
-        starts: SECOND_SEARCH_SLIDE_SHORTLIST,
-        ..SLIDE_GRID
-    };
-    let slides: Vec<RigidTransform> = ranking
-        .shifts(&candidates[best].0, &slide_shortlist, SLIDE_GRID.starts)
-        .collect();
-    candidates.par_extend(slides.par_iter().map(|s| ranking.refine(s)));
+    let slides = ranking.refined_slides(&candidates[best].0, &SLIDE_GRID);
+    candidates.extend(slides);
     settle(clouds, hulls, &candidates, range_deg)
 }
 
 /// The search that follows when the second search's answer breaks the cut too: the first
-/// search's `answer` and its best [`FAR_SLIDE_GRID`] shifts (the [`SLIDE_GRID`]`.starts` best
-/// by [`CutRanking`] of a shortlist of [`SECOND_SEARCH_SLIDE_SHORTLIST`]), each refined by a
-/// [`SECOND_SEARCH_KEEP`] fit, settled ([`settle`]).
+/// search's `answer` and its best [`FAR_SLIDE_GRID`] shifts ([`CutRanking::refined_slides`],
+/// as the second search slides its best), settled ([`settle`]).
 fn far_slide_search(
     clouds: &Clouds,
     hulls: &visibility::Hulls,
@@ -1085,11 +1095,8 @@ fn far_slide_search(
     answer: &RigidTransform,
     range_deg: f64,
 ) -> RigidTransform {
-    let slides: Vec<RigidTransform> = ranking
-        .shifts(answer, &FAR_SLIDE_GRID, SLIDE_GRID.starts)
-        .collect();
     let mut candidates = vec![(*answer, ranking.cost(answer))];
-    candidates.par_extend(slides.par_iter().map(|s| ranking.refine(s)));
+    candidates.extend(ranking.refined_slides(answer, &FAR_SLIDE_GRID));
     settle(clouds, hulls, &candidates, range_deg)
 }
 
@@ -1199,7 +1206,6 @@ mod tests {
     use super::*;
     use rcp_sim::{ShapeSplit, generate_pose_pair};
 
-    /// Asserts that `refined` lies under `max_deg` and 0.01 from `truth`.
     /// The shipped pose weights.
     fn shipped() -> RcpPoseEstimator {
         let path = concat!(
@@ -1209,6 +1215,7 @@ mod tests {
         RcpPoseEstimator::from_safetensors(Path::new(path)).unwrap()
     }
 
+    /// Asserts that `refined` lies under `max_deg` and 0.01 from `truth`.
     fn assert_lands_on(truth: &RigidTransform, refined: &RigidTransform, max_deg: f64) {
         let off = truth.inverse().compose(refined);
         assert!(

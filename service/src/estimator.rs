@@ -148,7 +148,7 @@ pub enum FlowRefine {
 }
 
 /// Everything an estimator may need from the command line.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EstimatorOptions {
     /// Scene-flow weights for `rcp` (default: the shipped ones compiled into the binary).
     pub weights: Option<PathBuf>,
@@ -177,6 +177,27 @@ pub struct EstimatorOptions {
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
     pub icp: crate::icp::IcpSettings,
+}
+
+/// What rcpd runs with no flags (its test checks the command line's defaults against this).
+impl Default for EstimatorOptions {
+    fn default() -> Self {
+        let patches = rcp_geom::PatchRefineParams::default();
+        Self {
+            weights: None,
+            pose_weights: None,
+            flow_refine: FlowRefine::Patches,
+            flow_refine_merge_rounds: patches.merge_rounds,
+            flow_refine_object_search: patches.object_search,
+            pose_refine: PoseRefine::Plane,
+            pose_rotation_range_deg: rcp_pose::estimator::default_rotation_range_deg(),
+            pose_search_stride: rcp_pose::estimator::SearchOptions::SERVED.stride,
+            pose_early_accept: rcp_pose::estimator::SearchOptions::SERVED.early_accept,
+            pose_far_slides: rcp_pose::estimator::SearchOptions::SERVED.far_slides,
+            pose_second_start: None,
+            icp: crate::icp::IcpSettings::default(),
+        }
+    }
 }
 
 impl EstimatorOptions {
@@ -223,18 +244,9 @@ mod tests {
 
     fn options(flow_refine: FlowRefine, rounds: usize) -> EstimatorOptions {
         EstimatorOptions {
-            weights: None,
-            pose_weights: None,
             flow_refine,
             flow_refine_merge_rounds: rounds,
-            flow_refine_object_search: 0.5,
-            pose_refine: PoseRefine::Plane,
-            pose_rotation_range_deg: 55.0,
-            pose_search_stride: 1,
-            pose_early_accept: true,
-            pose_far_slides: true,
-            pose_second_start: None,
-            icp: crate::icp::IcpSettings::default(),
+            ..EstimatorOptions::default()
         }
     }
 

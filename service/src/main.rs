@@ -218,30 +218,10 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     }
-    let icp_defaults = IcpSettings::default();
     let config = DaemonConfig {
         service: args.service.clone(),
         estimator: args.estimator,
-        estimator_options: EstimatorOptions {
-            weights: args.weights.clone(),
-            pose_weights: args.pose_weights.clone(),
-            flow_refine: args.flow_refine,
-            flow_refine_merge_rounds: usize::from(args.flow_refine_merge_rounds),
-            flow_refine_object_search: args.flow_refine_object_search,
-            pose_refine: args.pose_refine,
-            pose_rotation_range_deg: args.pose_rotation_range,
-            pose_search_stride: usize::from(args.pose_search_stride),
-            pose_early_accept: args.pose_early_accept,
-            pose_far_slides: args.pose_far_slides,
-            pose_second_start: args.pose_second_start,
-            icp: IcpSettings {
-                max_iterations: args.icp_max_iterations,
-                max_correspondence_distance: args
-                    .icp_max_distance
-                    .unwrap_or(icp_defaults.max_correspondence_distance),
-                ..icp_defaults
-            },
-        },
+        estimator_options: estimator_options(&args),
         max_points: args.max_points,
         workers: args.workers,
         worker_threads: usize::from(threads),
@@ -312,6 +292,31 @@ fn main() -> ExitCode {
     }
 }
 
+/// The estimators' settings of the command line.
+fn estimator_options(args: &Args) -> EstimatorOptions {
+    let icp_defaults = IcpSettings::default();
+    EstimatorOptions {
+        weights: args.weights.clone(),
+        pose_weights: args.pose_weights.clone(),
+        flow_refine: args.flow_refine,
+        flow_refine_merge_rounds: usize::from(args.flow_refine_merge_rounds),
+        flow_refine_object_search: args.flow_refine_object_search,
+        pose_refine: args.pose_refine,
+        pose_rotation_range_deg: args.pose_rotation_range,
+        pose_search_stride: usize::from(args.pose_search_stride),
+        pose_early_accept: args.pose_early_accept,
+        pose_far_slides: args.pose_far_slides,
+        pose_second_start: args.pose_second_start,
+        icp: IcpSettings {
+            max_iterations: args.icp_max_iterations,
+            max_correspondence_distance: args
+                .icp_max_distance
+                .unwrap_or(icp_defaults.max_correspondence_distance),
+            ..icp_defaults
+        },
+    }
+}
+
 fn init_logging(format: LogFormat, filter: &str) {
     let filter = tracing_subscriber::EnvFilter::try_new(filter)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
@@ -322,5 +327,18 @@ fn init_logging(format: LogFormat, filter: &str) {
     match format {
         LogFormat::Pretty => builder.init(),
         LogFormat::Json => builder.json().flatten_event(true).init(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rcpd_without_flags_runs_the_default_estimator_options() {
+        let args = Args::parse_from(["rcpd"]);
+        assert_eq!(estimator_options(&args), EstimatorOptions::default());
+        let far_off = Args::parse_from(["rcpd", "--pose-far-slides", "false"]);
+        assert!(!estimator_options(&far_off).pose_far_slides);
     }
 }

@@ -223,18 +223,12 @@ mod tests {
             (Some(false), false),
         ] {
             let est = RcpEstimator::load(&EstimatorOptions {
-                weights: None,
-                pose_weights: None,
                 flow_refine: crate::estimator::FlowRefine::None,
                 flow_refine_merge_rounds: 0,
                 flow_refine_object_search: 0.0,
                 pose_refine: PoseRefine::None,
-                pose_rotation_range_deg: rcp_pose::estimator::default_rotation_range_deg(),
-                pose_search_stride: 1,
-                pose_early_accept: true,
-                pose_far_slides: true,
                 pose_second_start: flag,
-                icp: crate::icp::IcpSettings::default(),
+                ..EstimatorOptions::default()
             })
             .unwrap();
             assert_eq!(est.pose.net().config().second_start, want, "{flag:?}");

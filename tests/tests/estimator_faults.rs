@@ -13,9 +13,8 @@ use rcp_client::{Client, ClientError};
 use rcp_proto::ErrorCode;
 use rcp_service::daemon::{self, DaemonConfig};
 use rcp_service::estimator::{
-    Estimate, Estimator, EstimatorError, EstimatorKind, EstimatorOptions, FlowRefine, PoseRefine,
+    Estimate, Estimator, EstimatorError, EstimatorKind, EstimatorOptions, PoseRefine,
 };
-use rcp_service::icp::IcpSettings;
 use rcp_tests::*;
 
 const PANIC: f32 = 1001.0;
@@ -113,18 +112,8 @@ impl InProcess {
             service: service.to_string(),
             estimator: EstimatorKind::Icp,
             estimator_options: EstimatorOptions {
-                weights: None,
-                pose_weights: None,
-                flow_refine: FlowRefine::Patches,
-                flow_refine_merge_rounds: 3,
-                flow_refine_object_search: 0.5,
                 pose_refine: PoseRefine::None,
-                pose_rotation_range_deg: 55.0,
-                pose_search_stride: 1,
-                pose_early_accept: true,
-                pose_far_slides: true,
-                pose_second_start: None,
-                icp: IcpSettings::default(),
+                ..EstimatorOptions::default()
             },
             max_points: 4096,
             workers,
