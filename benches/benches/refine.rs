@@ -158,12 +158,16 @@ fn pose(c: &mut Criterion) {
     });
     // validation pair 17000026 from ICP's pose: both searches end slid along the shape and
     // break the cut, so the far slides run too and bring it back (the estimator's test
-    // `answers_slid_beyond_the_second_searchs_reach_are_brought_back_by_far_slides`); and
+    // `answers_slid_beyond_the_second_searchs_reach_are_brought_back_by_far_slides`);
     // validation pair 3000021 cut as a depth camera sees it, from ICP's pose: every answer
-    // breaks the cut, so the far slides run in vain (`a_second_answer_that_breaks_the_cut_too_
-    // does_not_replace_the_first`; 714 of the 2048 points seen from the source's camera).
-    // Each with `--pose-far-slides true` and `false`.
+    // breaks the cut, so the far slides and the feature search run in vain (`a_second_answer_
+    // that_breaks_the_cut_too_does_not_replace_the_first`; 714 of the 2048 points seen from the
+    // source's camera); and validation pair 17000084 from ICP's pose: every search before the
+    // features ends 44 deg off (`a_pose_no_grid_start_reaches_is_found_by_matched_features`).
+    // `-far`: the defaults; `-no-far`: `--pose-far-slides false --pose-feature-search false`
+    // (the session-15 refinement); `-no-features`: `--pose-feature-search false`.
     let slid = generate_pose_pair(ShapeSplit::Validation, 17_000_026);
+    let turned = generate_pose_pair(ShapeSplit::Validation, 17_000_084);
     let view_cfg = SimConfig {
         pose: PoseConfig {
             crop: Crop::View,
@@ -172,16 +176,29 @@ fn pose(c: &mut Criterion) {
         ..Default::default()
     };
     let view = generate_pose_detail(ShapeSplit::Validation, 3_000_021, &view_cfg).pair;
-    let without = SearchOptions {
+    let neither = SearchOptions {
         far_slides: false,
+        feature_search: false,
         ..SearchOptions::FULL
     };
-    for (name, pair) in [("plane-slid", &slid), ("plane-view", &view)] {
+    let no_features = SearchOptions {
+        feature_search: false,
+        ..SearchOptions::FULL
+    };
+    for (name, pair) in [
+        ("plane-slid", &slid),
+        ("plane-view", &view),
+        ("plane-turned", &turned),
+    ] {
         let start = [icp(&pair.src, &pair.tgt, &IcpParams::default())
             .expect("ICP's pose")
             .transform];
-        for (far, search) in [("far", SearchOptions::FULL), ("no-far", without)] {
-            g.bench_function(format!("{name}-{far}/2048"), |b| {
+        for (later, search) in [
+            ("far", SearchOptions::FULL),
+            ("no-far", neither),
+            ("no-features", no_features),
+        ] {
+            g.bench_function(format!("{name}-{later}/2048"), |b| {
                 b.iter(|| {
                     black_box(refine_with_plane_icp_searched_from(
                         &pair.src, &pair.tgt, &start, range, search,

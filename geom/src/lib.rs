@@ -2,10 +2,11 @@
 //! farthest-point sampling, k-nearest neighbours (kiddo's k-d tree and a voxel grid, both exact)
 //! with within-radius queries, 3-NN inverse-distance interpolation, weighted Kabsch and rigid
 //! point-to-point ICP, a translation grid search for rigid fits, and a piecewise-rigid
-//! refinement of a scene flow.
+//! refinement of a scene flow, and a global registration by matched FPFH features and RANSAC.
 //!
 //! Everything here is plain Rust on `[f32; 3]` points and deterministic for a given input.
 
+mod features;
 mod icp;
 mod kabsch;
 mod neighbours;
@@ -16,6 +17,9 @@ mod sampling;
 mod search;
 mod transform;
 
+pub use features::{
+    FPFH_LEN, Fpfh, RansacParams, feature_matches, fpfh, outward_normals, ransac_poses,
+};
 pub use icp::{IcpParams, IcpResult, icp, icp_with_index};
 pub use kabsch::kabsch;
 pub use nalgebra;

@@ -132,6 +132,12 @@ impl RcpPoseEstimator {
         self.search.far_slides = on;
     }
 
+    /// Whether [`RcpPoseEstimator::pose_refined_by_plane_icp`] matches FPFH features when no
+    /// search's answer keeps the cut ([`SearchOptions::feature_search`], on by default).
+    pub fn set_feature_search(&mut self, on: bool) {
+        self.search.feature_search = on;
+    }
+
     /// How [`RcpPoseEstimator::pose_refined_by_plane_icp`] searches.
     pub fn search_options(&self) -> SearchOptions {
         self.search
@@ -326,6 +332,12 @@ pub struct SearchOptions {
     /// the cut and costs no more, [`SearchPath::SlidFar`]). Crops not cut by one plane (a
     /// depth camera's views) break the cut even at the true pose and pay for it in vain.
     pub far_slides: bool,
+    /// When no search's answer has kept the cut by then, the poses that matched FPFH features
+    /// agree with most ([`FEATURE_RANSAC`]) are refined as the second search refines; their
+    /// answer is kept only when it keeps the cut and costs no more than the first search's
+    /// ([`SearchPath::FeatureMatched`]). It reaches poses turned far from every start of the
+    /// grids. Depth-camera views pay for it in vain, as for the far slides.
+    pub feature_search: bool,
 }
 
 impl SearchOptions {
@@ -334,13 +346,16 @@ impl SearchOptions {
         stride: 1,
         early_accept: true,
         far_slides: true,
+        feature_search: true,
     };
 
-    /// The whole search, always, on the whole source, far slides included.
+    /// The whole search, always, on the whole source, far slides and the feature search
+    /// included.
     pub const FULL: Self = Self {
         stride: 1,
         early_accept: false,
         far_slides: true,
+        feature_search: true,
     };
 }
 
@@ -359,8 +374,13 @@ pub enum SearchPath {
     /// the first one, which keeps the cut and costs no more, replaced it
     /// ([`SearchOptions::far_slides`]).
     SlidFar,
-    /// Both searches ran (and the far slides, when on), and no later answer replaced the
-    /// first search's, which breaks the cut: what depth-camera views mostly get.
+    /// Both searches' answers (and the far slides', when on) broke the cut, and the answer of
+    /// the feature search ([`SearchOptions::feature_search`]), which keeps the cut and costs
+    /// no more, replaced the first search's.
+    FeatureMatched,
+    /// Both searches ran (and the far slides and the feature search, when on), and no later
+    /// answer replaced the first search's, which breaks the cut: what depth-camera views
+    /// mostly get.
     StillDoubted,
 }
 
@@ -533,6 +553,32 @@ pub const FAR_SLIDE_GRID: rcp_geom::ShiftGrid = rcp_geom::ShiftGrid {
     starts: SECOND_SEARCH_SLIDE_SHORTLIST,
 };
 
+/// Radius (in the trained frame: the unit sphere) of the neighbourhoods that the feature search
+/// ([`SearchOptions::feature_search`]) describes each point by. Of the 7 protocol pairs that
+/// both searches and the far slides left doubted in session 16's reports (15000128, 17000006,
+/// 17000084, 17000121, 17000191, 21000127, 7000005), 0.25 brought back 5, 0.2 four and 0.3
+/// three (`pose/examples/pose_fpfh.rs`).
+pub const FEATURE_RADIUS: f32 = 0.25;
+
+/// The most points of each cloud that the feature search describes (an even sample): the
+/// protocol's crops whole, a bound on the time for denser clouds.
+pub const FEATURE_POINTS: usize = 2048;
+
+/// The RANSAC of the feature search: 20000 triples; inliers within 0.05 (five times the
+/// protocol's noise); the 10 best hypotheses, 10 deg or 0.1 apart, are refined. On the 7
+/// pairs of [`FEATURE_RADIUS`], the best 5 brought back 4 and the best 10 five; 60000 triples
+/// brought back 4.
+pub const FEATURE_RANSAC: rcp_geom::RansacParams = rcp_geom::RansacParams {
+    triples: 20_000,
+    inlier_distance: 0.05,
+    min_edge: 0.05,
+    edge_ratio: 0.9,
+    hypotheses: 10,
+    distinct_deg: 10.0,
+    distinct_distance: 0.1,
+    seed: 0x5eed_f9f8,
+};
+
 /// How far (degrees) a candidate's rotation may lie from the best one's for the visibility
 /// cost to rank it ([`VISIBILITY_WEIGHT`]): it settles translations, not turns.
 pub const VISIBILITY_TURN_DEG: f64 = 5.0;
@@ -668,8 +714,8 @@ pub fn refine_with_plane_icp_thinned_from(
 }
 
 /// [`refine_with_plane_icp_from`] as `search` says ([`SearchOptions`]: the stride of the
-/// search ICPs, whether two agreeing starts are accepted without the search, and whether
-/// twice-doubted answers are slid farther), with the
+/// search ICPs, whether two agreeing starts are accepted without the search, whether
+/// twice-doubted answers are slid farther and features matched after that), with the
 /// part of the refinement that answered. A stride outside 1..=[`MAX_SEARCH_STRIDE`] is
 /// refused.
 pub fn refine_with_plane_icp_searched_from(
@@ -738,12 +784,21 @@ fn refine_onto(
     }
     if search.far_slides {
         let far = far_slide_search(&clouds, &hulls, &ranking, &first.answer, range_deg);
-        if far_answer_holds(&clouds, &check, &far, &first.answer) {
+        if later_answer_holds(&clouds, &check, &far, &first.answer) {
             return Ok(Refined {
                 pose: far,
                 path: SearchPath::SlidFar,
             });
         }
+    }
+    if search.feature_search
+        && let Some(matched) = feature_search(&clouds, &hulls, &ranking, range_deg)
+        && later_answer_holds(&clouds, &check, &matched, &first.answer)
+    {
+        return Ok(Refined {
+            pose: matched,
+            path: SearchPath::FeatureMatched,
+        });
     }
     Ok(Refined {
         pose: first.answer,
@@ -1100,18 +1155,53 @@ fn far_slide_search(
     settle(clouds, hulls, &candidates, range_deg)
 }
 
-/// Whether the far slides' answer `far` replaces the first search's `first`: it keeps the one
-/// cut (`check`, [`CUT_DOUBT`]) and its trimmed cost ([`RANKING_KEEP`]) is no higher. The
-/// slides it is for are search failures, whose true pose costs less than the slid answer; a
+/// Whether the answer of a search after both doubted ones (the far slides, the feature
+/// search), `later`, replaces the first search's `first`: it keeps the one cut (`check`,
+/// [`CUT_DOUBT`]) and its trimmed cost ([`RANKING_KEEP`]) is no higher. The failures these
+/// searches are for are search failures, whose true pose costs less than the first answer; a
 /// far answer that keeps the cut only by costing more traded a slide for a turn (15000128:
-/// 2.29 deg / 0.196 became 5.39 deg / 0.047 without this condition).
-fn far_answer_holds(
+/// 2.29 deg / 0.196 became 5.39 deg / 0.047 without the cost condition).
+fn later_answer_holds(
     clouds: &Clouds,
     check: &visibility::Hulls,
-    far: &RigidTransform,
+    later: &RigidTransform,
     first: &RigidTransform,
 ) -> bool {
-    check.uncut(far) <= CUT_DOUBT && clouds.cost(far) <= clouds.cost(first)
+    check.uncut(later) <= CUT_DOUBT && clouds.cost(later) <= clouds.cost(first)
+}
+
+/// The search that follows when the far slides' answer does not hold either
+/// ([`SearchOptions::feature_search`]): FPFH descriptors ([`FEATURE_RADIUS`]) of at most
+/// [`FEATURE_POINTS`] points of each cloud, each source point matched to the nearest target
+/// descriptor, the [`FEATURE_RANSAC`] hypotheses within `range_deg` refined by
+/// [`CutRanking::refine`] and settled ([`settle`]). None when no hypothesis is found.
+fn feature_search(
+    clouds: &Clouds,
+    hulls: &visibility::Hulls,
+    ranking: &CutRanking,
+    range_deg: f64,
+) -> Option<RigidTransform> {
+    let sample = |points: &[[f32; 3]]| -> Vec<[f32; 3]> {
+        let stride = points.len().div_ceil(FEATURE_POINTS).max(1);
+        points.iter().step_by(stride).copied().collect()
+    };
+    let (src, tgt) = (sample(clouds.src), sample(clouds.target.points));
+    let describe = |points: &[[f32; 3]]| {
+        rcp_geom::fpfh(points, &rcp_geom::outward_normals(points), FEATURE_RADIUS)
+    };
+    let (src_features, tgt_features) = rayon::join(|| describe(&src), || describe(&tgt));
+    let matches = rcp_geom::feature_matches(&src_features, &tgt_features);
+    let hypotheses = rcp_geom::ransac_poses(&src, &tgt, &matches, &FEATURE_RANSAC, &|t| {
+        within_range(t, range_deg)
+    });
+    if hypotheses.is_empty() {
+        return None;
+    }
+    let candidates: Vec<(RigidTransform, f32)> = hypotheses
+        .par_iter()
+        .map(|(h, _)| ranking.refine(h))
+        .collect();
+    Some(settle(clouds, hulls, &candidates, range_deg))
 }
 
 /// The answer among `candidates` (pose, cost): the lowest cost within `range_deg`
@@ -1561,7 +1651,8 @@ mod tests {
     /// Validation pair 3000021 cut as a depth camera sees it (`rcp-sim pose --crop view`):
     /// even the right answer leaves the points one view lacks around its outline, not beyond
     /// one plane, so it is doubted; the second search's answer, 19 deg off and still doubted,
-    /// must not replace it, nor the far slides' answer, which breaks the cut too.
+    /// must not replace it, nor the far slides' answer, which breaks the cut too, nor the
+    /// feature search's.
     #[test]
     fn a_second_answer_that_breaks_the_cut_too_does_not_replace_the_first() {
         let cfg = rcp_sim::SimConfig {
@@ -1590,6 +1681,13 @@ mod tests {
         assert!(truth.inverse().compose(&second).angle_degrees() > 10.0);
         let far = far_slide_search(&clouds, &hulls, &ranking, &first.answer, range);
         assert!(clouds.check_hulls().uncut(&far) > CUT_DOUBT);
+        let matched = feature_search(&clouds, &hulls, &ranking, range).expect("hypotheses");
+        assert!(!later_answer_holds(
+            &clouds,
+            &clouds.check_hulls(),
+            &matched,
+            &first.answer
+        ));
         let served = refine_with_plane_icp_searched_from(
             &pair.src,
             &pair.tgt,
@@ -1677,6 +1775,7 @@ mod tests {
         assert_eq!(served.pose, far);
         let without = SearchOptions {
             far_slides: false,
+            feature_search: false,
             ..SearchOptions::FULL
         };
         let served =
@@ -1688,13 +1787,15 @@ mod tests {
     /// Validation pair 15000128 (of a split used for choices) as served, from the network's
     /// pose and ICP's: both searches' answers break the cut; the far slides find one that
     /// keeps it but costs more (turned 5.4 deg from the truth instead of 2.3), so the first
-    /// answer stands ([`far_answer_holds`]), and the search on the same starts returns
-    /// exactly what it returns with the far slides off.
+    /// answer stands against it ([`later_answer_holds`]). The feature search then finds the
+    /// true pose, which keeps the cut at a lower cost; without it the first answer is served.
     #[test]
     fn a_far_answer_that_costs_more_than_the_first_does_not_replace_it() {
         let est = shipped();
         assert!(est.search_options().far_slides, "on by default");
+        assert!(est.search_options().feature_search, "on by default");
         let p = generate_pose_pair(ShapeSplit::Validation, 15_000_128);
+        let truth = crate::train::transform_of(&p).unwrap();
         assert!(InputFrame::for_source(&p.src).is_identity());
         let starts = [
             est.pose(&p.src, &p.tgt, 7).unwrap(),
@@ -1719,11 +1820,49 @@ mod tests {
             "the far answer keeps the cut"
         );
         assert!(clouds.cost(&far) > clouds.cost(&first.answer));
-        assert!(!far_answer_holds(&clouds, &check, &far, &first.answer));
+        assert!(!later_answer_holds(&clouds, &check, &far, &first.answer));
+        let matched = feature_search(&clouds, &hulls, &ranking, range).expect("hypotheses");
+        assert_lands_on(&truth, &matched, 1.0);
+        assert!(later_answer_holds(&clouds, &check, &matched, &first.answer));
         let served = est
+            .pose_refined_by_plane_icp_explained(&p.src, &p.tgt, 7)
+            .unwrap();
+        assert_eq!(served.path, SearchPath::FeatureMatched);
+        assert_eq!(served.pose, matched);
+        let mut without = est;
+        without.set_feature_search(false);
+        let served = without
             .pose_refined_by_plane_icp_explained(&p.src, &p.tgt, 7)
             .unwrap();
         assert_eq!(served.path, SearchPath::StillDoubted);
         assert_eq!(served.pose, first.answer);
+    }
+
+    /// Validation pair 17000084 (of a split used for choices) from ICP's pose: every search
+    /// before the features ends 44 deg off, breaking the cut; no start of the grids lies in
+    /// the truth's basin, and matched FPFH features do.
+    #[test]
+    fn a_pose_no_grid_start_reaches_is_found_by_matched_features() {
+        let p = generate_pose_pair(ShapeSplit::Validation, 17_000_084);
+        assert!(InputFrame::for_source(&p.src).is_identity());
+        let truth = crate::train::transform_of(&p).unwrap();
+        let icp = rcp_geom::icp(&p.src, &p.tgt, &rcp_geom::IcpParams::default())
+            .unwrap()
+            .transform;
+        let without = SearchOptions {
+            feature_search: false,
+            ..SearchOptions::FULL
+        };
+        let range = default_rotation_range_deg();
+        let before =
+            refine_with_plane_icp_searched_from(&p.src, &p.tgt, &[icp], range, without).unwrap();
+        assert_eq!(before.path, SearchPath::StillDoubted);
+        let off = truth.inverse().compose(&before.pose).angle_degrees();
+        assert!(off > 20.0, "the case needs the features: {off} deg off");
+        let served =
+            refine_with_plane_icp_searched_from(&p.src, &p.tgt, &[icp], range, SearchOptions::FULL)
+                .unwrap();
+        assert_eq!(served.path, SearchPath::FeatureMatched);
+        assert_lands_on(&truth, &served.pose, 1.0);
     }
 }

@@ -114,6 +114,9 @@ pub struct EvalReport {
     pub early_accept: bool,
     /// whether the plane refinement slid doubted answers farther (`--far-slides`)
     pub far_slides: bool,
+    /// whether the plane refinement matched features where every search stayed doubted
+    /// (`--feature-search`)
+    pub feature_search: bool,
     /// with `--refine-plane`: how many pairs the two agreeing starts answered
     pub agreed_pairs: Option<usize>,
     /// `--refine-plane`: the refinement started from ICP's pose
@@ -316,6 +319,7 @@ pub fn evaluate_with(
         search_stride: est.search_stride(),
         early_accept: est.search_options().early_accept,
         far_slides: est.search_options().far_slides,
+        feature_search: est.search_options().feature_search,
         agreed_pairs: plane.then(|| {
             results
                 .iter()
@@ -392,6 +396,9 @@ pub fn format_table(r: &EvalReport) -> String {
                 }
                 if !r.far_slides {
                     how.push("--pose-far-slides false".to_string());
+                }
+                if !r.feature_search {
+                    how.push("--pose-feature-search false".to_string());
                 }
                 let agreed = match (r.early_accept, r.agreed_pairs) {
                     (true, Some(n)) => format!(
@@ -489,6 +496,10 @@ pub struct EvalPoseArgs {
     /// break the crops' cut, as `rcpd --pose-far-slides` (default true)
     #[arg(long, value_name = "BOOL")]
     pub far_slides: Option<bool>,
+    /// `--refine-plane` matches FPFH features when every search's answer breaks the crops'
+    /// cut, as `rcpd --pose-feature-search` (default true)
+    #[arg(long, value_name = "BOOL")]
+    pub feature_search: Option<bool>,
     /// Diagnostic: replace the model's Kabsch confidences by the true overlap of each source
     /// point (needs the pairs' transforms); measures what better confidences would give
     #[arg(long)]
@@ -557,6 +568,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     if let Some(on) = args.far_slides {
         est.set_far_slides(on);
+    }
+    if let Some(on) = args.feature_search {
+        est.set_feature_search(on);
     }
     if let Some(on) = args.point_to_plane {
         est.set_point_to_plane(on);

@@ -173,6 +173,9 @@ pub struct EstimatorOptions {
     /// The plane refinement slides the first search's answer farther when both searches'
     /// answers break the crops' cut (`rcp_pose::estimator::SearchOptions::far_slides`).
     pub pose_far_slides: bool,
+    /// The plane refinement matches FPFH features when every search's answer breaks the
+    /// crops' cut (`rcp_pose::estimator::SearchOptions::feature_search`).
+    pub pose_feature_search: bool,
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
@@ -194,6 +197,7 @@ impl Default for EstimatorOptions {
             pose_search_stride: rcp_pose::estimator::SearchOptions::SERVED.stride,
             pose_early_accept: rcp_pose::estimator::SearchOptions::SERVED.early_accept,
             pose_far_slides: rcp_pose::estimator::SearchOptions::SERVED.far_slides,
+            pose_feature_search: rcp_pose::estimator::SearchOptions::SERVED.feature_search,
             pose_second_start: None,
             icp: crate::icp::IcpSettings::default(),
         }

@@ -104,6 +104,14 @@ struct Args {
     /// for it in vain.
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pose_far_slides: bool,
+    /// `--pose-refine plane`: when every search's answer (far slides included) breaks the
+    /// crops' one cut, match FPFH features between the clouds (rotation-invariant), refine the
+    /// 10 poses RANSAC finds most matches agree with, and keep that answer only when it keeps
+    /// the cut at no higher cost. `true` (default): poses turned far from every start of the
+    /// grids are reached (README, "Registration as served", step 10). `false`: for clouds not
+    /// cut by one plane (depth-camera views), which would pay for it in vain.
+    #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
+    pose_feature_search: bool,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
     /// pose, at twice the cost; `false`: the network's own start only. Default: what the pose
@@ -255,11 +263,13 @@ fn main() -> ExitCode {
                 .get_name(),
             if args.pose_refine == PoseRefine::Plane {
                 format!(
-                    " rotation_range={} search_stride={} early_accept={} far_slides={}",
+                    " rotation_range={} search_stride={} early_accept={} far_slides={} \
+                     feature_search={}",
                     args.pose_rotation_range,
                     args.pose_search_stride,
                     args.pose_early_accept,
-                    args.pose_far_slides
+                    args.pose_far_slides,
+                    args.pose_feature_search
                 )
             } else {
                 String::new()
@@ -306,6 +316,7 @@ fn estimator_options(args: &Args) -> EstimatorOptions {
         pose_search_stride: usize::from(args.pose_search_stride),
         pose_early_accept: args.pose_early_accept,
         pose_far_slides: args.pose_far_slides,
+        pose_feature_search: args.pose_feature_search,
         pose_second_start: args.pose_second_start,
         icp: IcpSettings {
             max_iterations: args.icp_max_iterations,
@@ -340,5 +351,7 @@ mod tests {
         assert_eq!(estimator_options(&args), EstimatorOptions::default());
         let far_off = Args::parse_from(["rcpd", "--pose-far-slides", "false"]);
         assert!(!estimator_options(&far_off).pose_far_slides);
+        let features_off = Args::parse_from(["rcpd", "--pose-feature-search", "false"]);
+        assert!(!estimator_options(&features_off).pose_feature_search);
     }
 }

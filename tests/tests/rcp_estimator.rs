@@ -419,19 +419,21 @@ fn rcpd_serves_poses_with_a_thinned_search_and_refuses_a_stride_out_of_range() {
     }
 }
 
-/// Starts rcpd (one worker) with `--FLAG VALUE` when `value` is given, checks that its ready
-/// line shows `key=VALUE` (`key=DEFAULT` without it), and sends validation pair `seed` as a
-/// pose request: the pose served and its error against the true motion (degrees, distance).
+/// Starts rcpd (one worker, and `also`) with `--FLAG VALUE` when `value` is given, checks
+/// that its ready line shows `key=VALUE` (`key=DEFAULT` without it), and sends validation pair
+/// `seed` as a pose request: the pose served and its error against the true motion (degrees,
+/// distance).
 fn pose_served_with(
-    flag: &str,
-    key: &str,
+    (flag, key): (&str, &str),
     value: Option<&str>,
     default: &str,
+    also: &[&str],
     seed: u64,
 ) -> (rcp_client::Pose, (f64, f64)) {
     let shown = value.unwrap_or(default);
     let service = unique_service(&format!("pose-{key}-{shown}"));
     let mut args = vec!["--workers", "1"];
+    args.extend(also);
     if let Some(v) = value {
         args.extend([flag, v]);
     }
@@ -458,10 +460,10 @@ fn pose_served_with(
 fn rcpd_answers_agreeing_starts_without_the_search_unless_told_to_search_always() {
     for (value, agreed) in [(None, true), (Some("false"), false)] {
         let (pose, (rot, off)) = pose_served_with(
-            "--pose-early-accept",
-            "early_accept",
+            ("--pose-early-accept", "early_accept"),
             value,
             "true",
+            &[],
             3_000_002,
         );
         assert!(
@@ -475,12 +477,17 @@ fn rcpd_answers_agreeing_starts_without_the_search_unless_told_to_search_always(
 /// Validation pair 17000026, whose two searches both end slid about 0.6 along the shape: the
 /// default daemon (`far_slides=true` in its ready line) slides the answer farther and lands
 /// within 1 degree and 0.01; `--pose-far-slides false` shows in the ready line and serves the
-/// slid answer.
+/// slid answer (with `--pose-feature-search false`, the search that would follow).
 #[test]
 fn rcpd_slides_twice_doubted_answers_farther_unless_told_not_to() {
     let served = |value| {
-        let (pose, error) =
-            pose_served_with("--pose-far-slides", "far_slides", value, "true", 17_000_026);
+        let (pose, error) = pose_served_with(
+            ("--pose-far-slides", "far_slides"),
+            value,
+            "true",
+            &["--pose-feature-search", "false"],
+            17_000_026,
+        );
         assert!(pose.refined && !pose.starts_agreed);
         error
     };
@@ -490,6 +497,32 @@ fn rcpd_slides_twice_doubted_answers_farther_unless_told_not_to() {
     assert!(
         off > 0.3,
         "without far slides the answer stays slid: {rot} deg, {off} off"
+    );
+}
+
+/// Validation pair 17000084, whose searches all end 44 deg off and break the cut, the far
+/// slides' answer too: the default daemon (`feature_search=true` in its ready line) matches
+/// FPFH features and lands within 1 degree and 0.01; `--pose-feature-search false` shows in
+/// the ready line and serves the answer over 20 degrees off.
+#[test]
+fn rcpd_matches_features_where_every_search_stays_doubted_unless_told_not_to() {
+    let served = |value| {
+        let (pose, error) = pose_served_with(
+            ("--pose-feature-search", "feature_search"),
+            value,
+            "true",
+            &[],
+            17_000_084,
+        );
+        assert!(pose.refined && !pose.starts_agreed);
+        error
+    };
+    let (rot, off) = served(None);
+    assert!(rot < 1.0 && off < 0.01, "features: {rot} deg, {off} off");
+    let (rot, off) = served(Some("false"));
+    assert!(
+        rot > 20.0,
+        "without the features the answer stays turned: {rot} deg, {off} off"
     );
 }
 
