@@ -165,7 +165,8 @@ fn pose(c: &mut Criterion) {
     // source's camera); and validation pair 17000084 from ICP's pose: every search before the
     // features ends 44 deg off (`a_pose_no_grid_start_reaches_is_found_by_matched_features`).
     // `-far`: the defaults; `-no-far`: `--pose-far-slides false --pose-feature-search false`
-    // (the session-15 refinement); `-no-features`: `--pose-feature-search false`.
+    // (the session-15 refinement); `-no-features`: `--pose-feature-search false` (not for the
+    // slid pair, where it is `-far`).
     let slid = generate_pose_pair(ShapeSplit::Validation, 17_000_026);
     let turned = generate_pose_pair(ShapeSplit::Validation, 17_000_084);
     let view_cfg = SimConfig {
@@ -198,6 +199,10 @@ fn pose(c: &mut Criterion) {
             ("no-far", neither),
             ("no-features", no_features),
         ] {
+            // the slid pair's far slides answer before the feature search would run
+            if name == "plane-slid" && later == "no-features" {
+                continue;
+            }
             g.bench_function(format!("{name}-{later}/2048"), |b| {
                 b.iter(|| {
                     black_box(refine_with_plane_icp_searched_from(

@@ -7,7 +7,9 @@
 //! else the cheapest), with its cut cost, its trimmed cost and whether it would replace the
 //! served answer. Environment: RADIUS (feature radius, 0.25), ITERS (RANSAC triples, 20000),
 //! TOP (10), EPS (inlier distance, 0.05), RANGE (per-axis rotation range of the hypotheses,
-//! 55), ALL (1: also pairs whose served answer is not doubted).
+//! 55), ALL (1: also pairs whose served answer is not doubted), VIEW (1: the pairs cut as a
+//! depth camera sees them, `rcp-sim pose --crop view`; then also the cost of trimmed ICP from
+//! the truth and the cheapest hypothesis whatever its cut).
 //! cargo build --release -p rcp-pose --example pose_fpfh; target/release/examples/pose_fpfh SEED...
 use rayon::prelude::*;
 use rcp_geom::{
@@ -40,6 +42,7 @@ fn main() -> anyhow::Result<()> {
     let eps = envf("EPS", 0.05) as f32;
     let all = std::env::var("ALL").is_ok();
     let range = envf("RANGE", 55.0);
+    let view = std::env::var("VIEW").is_ok();
     let params = RansacParams {
         triples: iters,
         inlier_distance: eps,
@@ -50,7 +53,18 @@ fn main() -> anyhow::Result<()> {
         RcpPoseEstimator::from_safetensors(std::path::Path::new("weights/rcp-pose.safetensors"))?;
     est.set_feature_search(std::env::var("FEATURES").map_or(true, |v| v != "0"));
     for s in seeds {
-        let p = generate_pose_pair(ShapeSplit::Validation, s);
+        let p = if view {
+            let cfg = rcp_sim::SimConfig {
+                pose: rcp_sim::PoseConfig {
+                    crop: rcp_sim::pose::Crop::View,
+                    ..Default::default()
+                },
+                ..Default::default()
+            };
+            rcp_sim::generate_pose_detail(ShapeSplit::Validation, s, &cfg).pair
+        } else {
+            generate_pose_pair(ShapeSplit::Validation, s)
+        };
         let truth = rcp_pose::train::transform_of(&p)?;
         let served = est.pose_refined_by_plane_icp(&p.src, &p.tgt, 7)?;
         let target = IcpTarget::new(&p.tgt, true);
@@ -131,6 +145,27 @@ fn main() -> anyhow::Result<()> {
                 );
             }
             _ => println!(" | corr {} good {good} | no hypothesis", corr.len()),
+        }
+        if view {
+            let at_truth = trimmed_icp(&p.src, &target, truth, PLANE_ICP_ITERATIONS, POLISH_KEEP);
+            let t = pair_errors(&at_truth, &truth);
+            print!(
+                "    truth-refined R {:.2} t {:.3} cut {:.4} cost {:.5}",
+                t.error_r_deg,
+                t.error_t,
+                check.uncut(&at_truth),
+                cost(&at_truth)
+            );
+            if let Some((b, c)) = fitted.iter().min_by(|a, b| a.1.total_cmp(&b.1)) {
+                let be = pair_errors(b, &truth);
+                print!(
+                    " | cheapest R {:.2} t {:.3} cut {:.4} cost {c:.5}",
+                    be.error_r_deg,
+                    be.error_t,
+                    check.uncut(b)
+                );
+            }
+            println!();
         }
     }
     Ok(())

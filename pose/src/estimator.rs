@@ -20,8 +20,8 @@ pub struct RcpPoseEstimator {
     mode: Mode,
     /// Per-axis rotation range of [`RcpPoseEstimator::pose_refined_by_plane_icp`]'s answers.
     rotation_range_deg: f64,
-    /// [`RcpPoseEstimator::set_search_stride`], [`RcpPoseEstimator::set_early_accept`] and
-    /// [`RcpPoseEstimator::set_far_slides`].
+    /// [`RcpPoseEstimator::set_search_stride`], [`RcpPoseEstimator::set_early_accept`],
+    /// [`RcpPoseEstimator::set_far_slides`] and [`RcpPoseEstimator::set_feature_search`].
     search: SearchOptions,
 }
 
@@ -556,8 +556,8 @@ pub const FAR_SLIDE_GRID: rcp_geom::ShiftGrid = rcp_geom::ShiftGrid {
 /// Radius (in the trained frame: the unit sphere) of the neighbourhoods that the feature search
 /// ([`SearchOptions::feature_search`]) describes each point by. Of the 7 protocol pairs that
 /// both searches and the far slides left doubted in session 16's reports (15000128, 17000006,
-/// 17000084, 17000121, 17000191, 21000127, 7000005), 0.25 brought back 5, 0.2 four and 0.3
-/// three (`pose/examples/pose_fpfh.rs`).
+/// 17000084, 17000121, 17000191, 21000127, 7000005), 0.25 brought back 4 under 1 deg, 0.2 and
+/// 0.3 three each (`pose/examples/pose_fpfh.rs`, `runs/eval-s17/diag/fpfh-*.log`).
 pub const FEATURE_RADIUS: f32 = 0.25;
 
 /// The most points of each cloud that the feature search describes (an even sample): the
@@ -566,8 +566,9 @@ pub const FEATURE_POINTS: usize = 2048;
 
 /// The RANSAC of the feature search: 20000 triples; inliers within 0.05 (five times the
 /// protocol's noise); the 10 best hypotheses, 10 deg or 0.1 apart, are refined. On the 7
-/// pairs of [`FEATURE_RADIUS`], the best 5 brought back 4 and the best 10 five; 60000 triples
-/// brought back 4.
+/// pairs of [`FEATURE_RADIUS`] the best 10 brought back 4, the best 5 three, 60000 triples
+/// three, and hypotheses outside the rotation range admitted two. The draws differ with the
+/// settings, and with 5-45 of 1434 matches right per pair, which pairs come back does too.
 pub const FEATURE_RANSAC: rcp_geom::RansacParams = rcp_geom::RansacParams {
     triples: 20_000,
     inlier_distance: 0.05,
@@ -666,7 +667,8 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// its answer replaces the first only if it keeps the one cut (under [`CUT_DOUBT`]). When it
 /// does not, the first answer's shifts of [`FAR_SLIDE_GRID`] (twice as far) are refined and
 /// ranked alike, and their answer replaces the first when it keeps the cut at no higher
-/// trimmed cost.
+/// trimmed cost. When that does not hold either, the poses matched FPFH features agree with
+/// ([`FEATURE_RANSAC`]) are refined alike, under the same rule.
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -683,8 +685,8 @@ pub fn refine_with_plane_icp(
 /// and the visibility cost among the answers near it decide, and the [`POLISH_KEEP`] fit
 /// settles the winner; a doubted winner ([`CUT_DOUBT`]) is searched again, then slid farther
 /// when that search's answer is doubted too, and replaced by the second search's answer when
-/// it keeps the cut, else by the far slides' when it keeps the cut at no higher trimmed cost
-/// ([`SearchPath`]). Runs in the pair's
+/// it keeps the cut, else by the far slides' and then by the feature search's when it keeps
+/// the cut at no higher trimmed cost ([`SearchPath`]). Runs in the pair's
 /// [`InputFrame`], where its distances and shifts are the protocol's.
 pub fn refine_with_plane_icp_from(
     src: &[[f32; 3]],
@@ -1237,7 +1239,7 @@ fn settle(
 impl RcpPoseEstimator {
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp_searched_from`] its pose
     /// and the pose of point-to-point ICP from identity (when ICP finds one), as
-    /// [`RcpPoseEstimator::search_options`] say (stride, early answer, far slides). Measured on two
+    /// [`RcpPoseEstimator::search_options`] say (stride, early answer, far slides, feature search). Measured on two
     /// selection splits of 30 pairs (seeds 3000000 and 5000000, 7 iterations), mean Error(R)
     /// with the single-axis restarts only (session 7): from the network's pose alone 2.07 and
     /// 2.81 deg, from ICP's alone 7.08 and 8.50, from both 1.64 and 1.66 (Error(t) 0.043 and

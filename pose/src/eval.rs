@@ -76,8 +76,8 @@ pub struct PairResult {
     pub refined: Option<PairErrors>,
     pub refined_ms: Option<f64>,
     /// with `--refine-plane`: the part of the refinement that answered (`SearchPath`: the two
-    /// starts agreed, the first search, the second search, the far slides, or none of the
-    /// later ones and the first search's answer still doubted)
+    /// starts agreed, the first search, the second search, the far slides, the feature
+    /// search, or none of the later ones and the first search's answer still doubted)
     pub refined_path: Option<SearchPath>,
     /// with `--refine-plane`: the same refinement started from ICP's pose instead (what the
     /// network contributes), and the time of ICP + refinement

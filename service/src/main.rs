@@ -101,15 +101,18 @@ struct Args {
     /// the cut at no higher cost. `true` (default): slides of 0.25-0.85 along long shapes
     /// brought back (README, "Registration as served", step 9). `false`: for clouds not cut by
     /// one plane (depth-camera views), which break the cut even at the true pose and would pay
-    /// for it in vain.
+    /// for it in vain (with `--pose-feature-search false`, which would then run instead).
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pose_far_slides: bool,
-    /// `--pose-refine plane`: when every search's answer (far slides included) breaks the
-    /// crops' one cut, match FPFH features between the clouds (rotation-invariant), refine the
-    /// 10 poses RANSAC finds most matches agree with, and keep that answer only when it keeps
-    /// the cut at no higher cost. `true` (default): poses turned far from every start of the
-    /// grids are reached (README, "Registration as served", step 10). `false`: for clouds not
-    /// cut by one plane (depth-camera views), which would pay for it in vain.
+    /// `--pose-refine plane`: when every search's answer (the far slides', when on) breaks the
+    /// crops' one cut, match FPFH features between the clouds (rotation-invariant; radius 0.25
+    /// in the trained frame, at most 2048 points of each cloud), refine the 10 poses within
+    /// `--pose-rotation-range` that RANSAC finds most matches agree with (drawn from a fixed
+    /// seed: the same answer every run), and keep that answer only when it keeps the cut at
+    /// no higher cost. About 0.2-0.4 s more on one thread, only for such pairs. `true`
+    /// (default): poses turned far from every start of the grids are reached (README,
+    /// "Registration as served", step 10). `false`: for clouds not cut by one plane
+    /// (depth-camera views), which would pay for it in vain.
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pose_feature_search: bool,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from

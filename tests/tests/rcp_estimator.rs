@@ -474,10 +474,11 @@ fn rcpd_answers_agreeing_starts_without_the_search_unless_told_to_search_always(
     }
 }
 
-/// Validation pair 17000026, whose two searches both end slid about 0.6 along the shape: the
-/// default daemon (`far_slides=true` in its ready line) slides the answer farther and lands
-/// within 1 degree and 0.01; `--pose-far-slides false` shows in the ready line and serves the
-/// slid answer (with `--pose-feature-search false`, the search that would follow).
+/// Validation pair 17000026, whose two searches both end slid about 0.6 along the shape: a
+/// daemon with the default far slides (`far_slides=true` in its ready line) slides the answer
+/// farther and lands within 1 degree and 0.01; `--pose-far-slides false` shows in the ready
+/// line and serves the slid answer. Both run `--pose-feature-search false`, so that the search
+/// after the far slides cannot stand in for them.
 #[test]
 fn rcpd_slides_twice_doubted_answers_farther_unless_told_not_to() {
     let served = |value| {
