@@ -178,6 +178,10 @@ pub struct Pose {
     /// The pose's two independent starts agreed after refinement, so the daemon answered
     /// without its wider search ([`rcp_proto::response_flags::STARTS_AGREED`]).
     pub starts_agreed: bool,
+    /// The refined pose still breaks the crops' cut after every search: on clouds cut by one
+    /// plane each, a likely wrong answer; on a range sensor's views, one no search could
+    /// confirm ([`rcp_proto::response_flags::CUT_DOUBTED`]).
+    pub cut_doubted: bool,
     pub timings: StageTimings,
     pub round_trip: Duration,
     pub request_id: u64,
@@ -413,6 +417,7 @@ impl Client {
             iterations: h.iterations,
             refined: h.refined(),
             starts_agreed: h.starts_agreed(),
+            cut_doubted: h.cut_doubted(),
             timings: h.timings,
             round_trip: reply.round_trip,
             request_id: h.request_id,

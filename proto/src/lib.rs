@@ -67,6 +67,15 @@ pub mod response_flags {
     /// search (`rcpd --pose-early-accept`): on validation pairs such answers were as accurate
     /// as the search's. Clear when the search decided, or for flow.
     pub const STARTS_AGREED: u32 = 1 << 1;
+    /// A refined pose that still breaks the crops' cut after every search of `rcpd
+    /// --pose-refine plane`: the points one cloud lacks lie on more than one side of the other,
+    /// where each crop cut by one plane leaves them beyond one. On such crops (the protocol's)
+    /// the answer is likely wrong (3 of the 4 validation pairs of session 17's reports that
+    /// ended so were 14-18 deg off). Clouds seen from one side by a range sensor break the cut
+    /// even at the true pose: there it marks an answer no search could confirm (26 of 30
+    /// depth-camera views, all 9 of their failures among them). Clear for flow, for poses not
+    /// refined so, and for answers that keep the cut.
+    pub const CUT_DOUBTED: u32 = 1 << 2;
 }
 
 /// What a request asks for. Sent as a `u32`; 0 is deliberately no task so a zeroed header is
@@ -370,6 +379,11 @@ impl ResponseHeader {
         self.flags & response_flags::STARTS_AGREED != 0
     }
 
+    /// The refined pose still breaks the crops' cut ([`response_flags::CUT_DOUBTED`]).
+    pub fn cut_doubted(&self) -> bool {
+        self.flags & response_flags::CUT_DOUBTED != 0
+    }
+
     /// Ok, or the error this response carries (an unknown status maps to `Internal`).
     pub fn result(&self) -> Result<(), ProtoError> {
         match ErrorCode::from_u32(self.status) {
@@ -606,6 +620,24 @@ pub fn check_clouds(source: &[[f32; 3]], target: &[[f32; 3]]) -> Result<(), Prot
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_response_flag_is_its_own_bit_and_read_by_its_accessor() {
+        use response_flags::{CUT_DOUBTED, REFINED, STARTS_AGREED};
+        assert_eq!(REFINED & STARTS_AGREED, 0);
+        assert_eq!((REFINED | STARTS_AGREED) & CUT_DOUBTED, 0);
+        let read = |flags| {
+            let h = ResponseHeader {
+                flags,
+                ..Default::default()
+            };
+            (h.refined(), h.starts_agreed(), h.cut_doubted())
+        };
+        assert_eq!(read(0), (false, false, false));
+        assert_eq!(read(REFINED), (true, false, false));
+        assert_eq!(read(STARTS_AGREED), (false, true, false));
+        assert_eq!(read(REFINED | CUT_DOUBTED), (true, false, true));
+    }
 
     fn flow_header(n: u32, m: u32) -> RequestHeader {
         RequestHeader {

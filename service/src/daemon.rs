@@ -730,6 +730,9 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: &rayon::Thre
     if estimate.starts_agreed {
         response.flags |= rcp_proto::response_flags::STARTS_AGREED;
     }
+    if estimate.cut_doubted {
+        response.flags |= rcp_proto::response_flags::CUT_DOUBTED;
+    }
     response.residual = estimate.residual.unwrap_or(-1.0);
     response.flow_rows = if shape.task == Task::Flow {
         shape.source_points as u32

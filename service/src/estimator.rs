@@ -27,6 +27,9 @@ pub struct Estimate {
     /// A pose's refinement answered from two agreeing starts, without its search
     /// (`rcp_proto::response_flags::STARTS_AGREED`).
     pub starts_agreed: bool,
+    /// A pose's refinement answered with the first search's answer still over the cut doubt
+    /// after every search (`rcp_proto::response_flags::CUT_DOUBTED`).
+    pub cut_doubted: bool,
 }
 
 /// An estimator could not answer for this input; the message names the reason.

@@ -64,6 +64,7 @@ impl IcpEstimator {
                 model: Duration::ZERO,
                 refined: false,
                 starts_agreed: false,
+                cut_doubted: false,
             });
         };
         let params = IcpParams {
@@ -82,6 +83,7 @@ impl IcpEstimator {
             model,
             refined: false,
             starts_agreed: false,
+            cut_doubted: false,
         })
     }
 }

@@ -166,6 +166,7 @@ impl Estimator for RcpEstimator {
             model,
             refined: params.is_some(),
             starts_agreed: false,
+            cut_doubted: false,
         })
     }
 
@@ -187,17 +188,17 @@ impl Estimator for RcpEstimator {
             PoseRefine::None => self
                 .pose
                 .pose(source, target, iterations_net)
-                .map(|p| (p, false)),
+                .map(|p| (p, None)),
             PoseRefine::Plane => self
                 .pose
                 .pose_refined_by_plane_icp_explained(source, target, iterations_net)
-                .map(|r| (r.pose, r.path == SearchPath::Agreed)),
+                .map(|r| (r.pose, Some(r.path))),
             PoseRefine::Icp => self
                 .pose
                 .pose_refined_by_icp(source, target, iterations_net)
-                .map(|p| (p, false)),
+                .map(|p| (p, None)),
         });
-        let (pose, starts_agreed) = pose.map_err(|e| EstimatorError(e.to_string()))?;
+        let (pose, path) = pose.map_err(|e| EstimatorError(e.to_string()))?;
         Ok(Estimate {
             transform: Some(pose),
             iterations: iterations as u32,
@@ -205,7 +206,8 @@ impl Estimator for RcpEstimator {
             preprocess: std::time::Duration::ZERO,
             model,
             refined: how != PoseRefine::None,
-            starts_agreed,
+            starts_agreed: path == Some(SearchPath::Agreed),
+            cut_doubted: path == Some(SearchPath::StillDoubted),
         })
     }
 }

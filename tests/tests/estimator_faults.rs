@@ -62,6 +62,7 @@ fn estimate(transform: Option<rcp_geom::RigidTransform>) -> Estimate {
         model: Duration::ZERO,
         refined: false,
         starts_agreed: false,
+        cut_doubted: false,
     }
 }
 

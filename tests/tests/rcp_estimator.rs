@@ -471,14 +471,18 @@ fn rcpd_answers_agreeing_starts_without_the_search_unless_told_to_search_always(
             "early accept {value:?}: {rot} deg, {off} off"
         );
         assert_eq!(pose.starts_agreed, agreed, "early accept {value:?}");
+        assert!(
+            !pose.cut_doubted,
+            "early accept {value:?}: the answer keeps the cut"
+        );
     }
 }
 
 /// Validation pair 17000026, whose two searches both end slid about 0.6 along the shape: a
 /// daemon with the default far slides (`far_slides=true` in its ready line) slides the answer
 /// farther and lands within 1 degree and 0.01; `--pose-far-slides false` shows in the ready
-/// line and serves the slid answer. Both run `--pose-feature-search false`, so that the search
-/// after the far slides cannot stand in for them.
+/// line and serves the slid answer, flagged `cut_doubted`. Both run `--pose-feature-search
+/// false`, so that the search after the far slides cannot stand in for them.
 #[test]
 fn rcpd_slides_twice_doubted_answers_farther_unless_told_not_to() {
     let served = |value| {
@@ -490,21 +494,24 @@ fn rcpd_slides_twice_doubted_answers_farther_unless_told_not_to() {
             17_000_026,
         );
         assert!(pose.refined && !pose.starts_agreed);
-        error
+        (error, pose.cut_doubted)
     };
-    let (rot, off) = served(None);
+    let ((rot, off), doubted) = served(None);
     assert!(rot < 1.0 && off < 0.01, "far slides: {rot} deg, {off} off");
-    let (rot, off) = served(Some("false"));
+    assert!(!doubted, "the far slides' answer keeps the cut");
+    let ((rot, off), doubted) = served(Some("false"));
     assert!(
         off > 0.3,
         "without far slides the answer stays slid: {rot} deg, {off} off"
     );
+    assert!(doubted, "the slid answer is served as doubted");
 }
 
 /// Validation pair 17000084, whose searches all end 44 deg off and break the cut, the far
 /// slides' answer too: the default daemon (`feature_search=true` in its ready line) matches
 /// FPFH features and lands within 1 degree and 0.01; `--pose-feature-search false` shows in
-/// the ready line and serves the answer over 20 degrees off.
+/// the ready line and serves the answer over 20 degrees off, flagged `cut_doubted`
+/// (`CUT_DOUBTED`; the default's answer is not).
 #[test]
 fn rcpd_matches_features_where_every_search_stays_doubted_unless_told_not_to() {
     let served = |value| {
@@ -516,14 +523,19 @@ fn rcpd_matches_features_where_every_search_stays_doubted_unless_told_not_to() {
             17_000_084,
         );
         assert!(pose.refined && !pose.starts_agreed);
-        error
+        (error, pose.cut_doubted)
     };
-    let (rot, off) = served(None);
+    let ((rot, off), doubted) = served(None);
     assert!(rot < 1.0 && off < 0.01, "features: {rot} deg, {off} off");
-    let (rot, off) = served(Some("false"));
+    assert!(!doubted, "the features' answer keeps the cut");
+    let ((rot, off), doubted) = served(Some("false"));
     assert!(
         rot > 20.0,
         "without the features the answer stays turned: {rot} deg, {off} off"
+    );
+    assert!(
+        doubted,
+        "the turned answer is served as doubted (CUT_DOUBTED)"
     );
 }
 

@@ -280,6 +280,7 @@ fn run(args: &Args) -> Result<(), String> {
                         "iterations": pose.iterations,
                         "refined": pose.refined,
                         "starts_agreed": pose.starts_agreed,
+                        "cut_doubted": pose.cut_doubted,
                         "residual": pose.residual,
                         "output": output.as_ref().map(|p| p.display().to_string()),
                         "timings": timings_json(&pose.timings, pose.round_trip),
@@ -293,7 +294,7 @@ fn run(args: &Args) -> Result<(), String> {
                     );
                 }
                 println!(
-                    "rotation {:.4} deg, translation ({:.4}, {:.4}, {:.4}), iterations {}{}{}{}; {}",
+                    "rotation {:.4} deg, translation ({:.4}, {:.4}, {:.4}), iterations {}{}{}{}{}; {}",
                     pose.transform.angle_degrees(),
                     t.x,
                     t.y,
@@ -302,6 +303,11 @@ fn run(args: &Args) -> Result<(), String> {
                     refined_text(pose.refined),
                     if pose.starts_agreed {
                         ", starts agreed"
+                    } else {
+                        ""
+                    },
+                    if pose.cut_doubted {
+                        ", cut doubted"
                     } else {
                         ""
                     },

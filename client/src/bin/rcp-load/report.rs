@@ -20,6 +20,8 @@ pub struct Report {
     pub ok: u64,
     /// [`ClientResult::starts_agreed`], summed.
     pub starts_agreed: u64,
+    /// [`ClientResult::cut_doubted`], summed.
+    pub cut_doubted: u64,
     pub timeouts: u64,
     pub errors: BTreeMap<String, u64>,
     pub failed_clients: Vec<(usize, String)>,
@@ -37,6 +39,7 @@ impl Report {
             answered: 0,
             ok: 0,
             starts_agreed: 0,
+            cut_doubted: 0,
             timeouts: 0,
             errors: BTreeMap::new(),
             failed_clients: Vec::new(),
@@ -54,6 +57,7 @@ impl Report {
             r.answered += c.answered;
             r.ok += c.ok;
             r.starts_agreed += c.starts_agreed;
+            r.cut_doubted += c.cut_doubted;
             r.timeouts += c.timeouts;
             for (k, v) in &c.errors {
                 *r.errors.entry(k.clone()).or_default() += v;
@@ -116,6 +120,11 @@ impl Report {
                 s,
                 "poses answered by two agreeing starts, without the search: {} of {} ok",
                 self.starts_agreed, self.ok
+            );
+            let _ = writeln!(
+                s,
+                "poses whose answer still breaks the crops' cut (cut doubted): {} of {} ok",
+                self.cut_doubted, self.ok
             );
         }
         if plan.rate > 0.0 && self.scheduled > self.sent {
@@ -207,6 +216,7 @@ impl Report {
             "answered": self.answered,
             "ok": self.ok,
             "starts_agreed": self.starts_agreed,
+            "cut_doubted": self.cut_doubted,
             "timeouts": self.timeouts,
             "errors_by_code": self.errors,
             "failed_clients": self.failed_clients.iter()

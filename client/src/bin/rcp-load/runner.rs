@@ -125,6 +125,9 @@ pub struct ClientResult {
     /// Ok pose responses whose two starts agreed, answered without the daemon's search
     /// (`rcp_proto::response_flags::STARTS_AGREED`).
     pub starts_agreed: u64,
+    /// Ok pose responses whose refined answer still breaks the crops' cut
+    /// (`rcp_proto::response_flags::CUT_DOUBTED`).
+    pub cut_doubted: u64,
     /// Error responses and client-side failures, by code name.
     pub errors: BTreeMap<String, u64>,
     pub timeouts: u64,
@@ -143,6 +146,7 @@ impl ClientResult {
             answered: 0,
             ok: 0,
             starts_agreed: 0,
+            cut_doubted: 0,
             errors: BTreeMap::new(),
             timeouts: 0,
             hists: Hists::new(),
@@ -245,10 +249,11 @@ pub fn run_client(
         let latency = done.duration_since(intended);
         let ok = outcome.is_ok();
         match &outcome {
-            Ok((server, write, agreed)) => {
+            Ok((server, write, flags)) => {
                 result.answered += 1;
                 result.ok += 1;
-                result.starts_agreed += u64::from(*agreed);
+                result.starts_agreed += u64::from(flags.starts_agreed);
+                result.cut_doubted += u64::from(flags.cut_doubted);
                 let round_trip = done.duration_since(began);
                 let h = &mut result.hists;
                 record(&mut h.latency, latency);
@@ -295,13 +300,19 @@ pub fn run_client(
     result
 }
 
+/// What a pose response's flags said (`rcp_proto::response_flags`); both false for flow.
+struct PoseFlags {
+    starts_agreed: bool,
+    cut_doubted: bool,
+}
+
 /// One flow/pose call through the zero-copy path: loan the request, write both clouds straight
 /// into shared memory, send, read the reply in place.
 fn one_request(
     client: &mut Client,
     plan: &Plan,
     pair: &Pair,
-) -> Result<(rcp_proto::StageTimings, Duration, bool), ClientError> {
+) -> Result<(rcp_proto::StageTimings, Duration, PoseFlags), ClientError> {
     let began = Instant::now();
     let mut loan = client.loan_with(
         plan.task,
@@ -317,11 +328,12 @@ fn one_request(
     let reply = loan.send()?;
     // Touch the reply where it lies so the read is part of the measurement.
     std::hint::black_box(reply.flow().last());
-    Ok((
-        reply.header().timings,
-        write,
-        reply.header().starts_agreed(),
-    ))
+    let h = reply.header();
+    let flags = PoseFlags {
+        starts_agreed: h.starts_agreed(),
+        cut_doubted: h.cut_doubted(),
+    };
+    Ok((h.timings, write, flags))
 }
 
 /// A daemon that is gone or full answers at once; pause briefly so a client does not spin.
