@@ -180,7 +180,8 @@ pub struct Pose {
     pub starts_agreed: bool,
     /// The refined pose still breaks the crops' cut after every search: on clouds cut by one
     /// plane each, a likely wrong answer; on a range sensor's views, one no search could
-    /// confirm ([`rcp_proto::response_flags::CUT_DOUBTED`]).
+    /// confirm ([`rcp_proto::response_flags::CUT_DOUBTED`]; daemons before session 17 never
+    /// set it).
     pub cut_doubted: bool,
     pub timings: StageTimings,
     pub round_trip: Duration,

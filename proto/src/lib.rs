@@ -74,7 +74,8 @@ pub mod response_flags {
     /// ended so were 14-18 deg off). Clouds seen from one side by a range sensor break the cut
     /// even at the true pose: there it marks an answer no search could confirm (26 of 30
     /// depth-camera views, all 9 of their failures among them). Clear for flow, for poses not
-    /// refined so, and for answers that keep the cut.
+    /// refined so, and for answers that keep the cut. Daemons before session 17 never set it,
+    /// so a clear bit from them confirms nothing.
     pub const CUT_DOUBTED: u32 = 1 << 2;
 }
 

@@ -422,7 +422,8 @@ fn rcpd_serves_poses_with_a_thinned_search_and_refuses_a_stride_out_of_range() {
 /// Starts rcpd (one worker, and `also`) with `--FLAG VALUE` when `value` is given, checks
 /// that its ready line shows `key=VALUE` (`key=DEFAULT` without it), and sends validation pair
 /// `seed` as a pose request: the pose served and its error against the true motion (degrees,
-/// distance).
+/// distance). The same request without the refinement (`Refinement::Skip`) must then come back
+/// unrefined and without `cut_doubted`, which only the refinement's searches can set.
 fn pose_served_with(
     (flag, key): (&str, &str),
     value: Option<&str>,
@@ -449,6 +450,13 @@ fn pose_served_with(
     let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
     let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
     let error = pose_error(&pose.transform, &truth);
+    let skipped = client
+        .pose_with(&pair.src, &pair.tgt, 7, Refinement::Skip)
+        .unwrap();
+    assert!(
+        !skipped.refined && !skipped.cut_doubted && !skipped.starts_agreed,
+        "an unrefined pose carries no refinement bit"
+    );
     (pose, error)
 }
 
