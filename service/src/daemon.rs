@@ -762,6 +762,9 @@ fn serve(job: Job, shared: &Shared, notifier: &Notifier<Ipc>, pool: &rayon::Thre
                 source = shape.source_points,
                 target = shape.target_points,
                 iterations = estimate.iterations,
+                refined = estimate.refined,
+                starts_agreed = estimate.starts_agreed,
+                cut_doubted = estimate.cut_doubted,
                 "served"
             );
         }
