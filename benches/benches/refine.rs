@@ -186,27 +186,25 @@ fn pose(c: &mut Criterion) {
         feature_search: false,
         ..SearchOptions::FULL
     };
-    for (name, pair) in [
-        ("plane-slid", &slid),
-        ("plane-view", &view),
-        ("plane-turned", &turned),
+    let variants = [
+        ("far", SearchOptions::FULL),
+        ("no-far", neither),
+        ("no-features", no_features),
+    ];
+    // the slid pair's far slides answer before the feature search would run
+    for (name, pair, variants) in [
+        ("plane-slid", &slid, &variants[..2]),
+        ("plane-view", &view, &variants[..]),
+        ("plane-turned", &turned, &variants[..]),
     ] {
         let start = [icp(&pair.src, &pair.tgt, &IcpParams::default())
             .expect("ICP's pose")
             .transform];
-        for (later, search) in [
-            ("far", SearchOptions::FULL),
-            ("no-far", neither),
-            ("no-features", no_features),
-        ] {
-            // the slid pair's far slides answer before the feature search would run
-            if name == "plane-slid" && later == "no-features" {
-                continue;
-            }
+        for (later, search) in variants {
             g.bench_function(format!("{name}-{later}/2048"), |b| {
                 b.iter(|| {
                     black_box(refine_with_plane_icp_searched_from(
-                        &pair.src, &pair.tgt, &start, range, search,
+                        &pair.src, &pair.tgt, &start, range, *search,
                     ))
                 })
             });

@@ -9,6 +9,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use nalgebra::Vector3;
+
 use crate::neighbours::{GridIndex, KnnIndex};
 use crate::plane::normals;
 use crate::transform::RigidTransform;
@@ -35,40 +37,22 @@ pub fn outward_normals(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
         return Vec::new();
     }
     let n = points.len() as f32;
-    let c = points.iter().fold([0.0f32; 3], |a, p| {
-        [a[0] + p[0] / n, a[1] + p[1] / n, a[2] + p[2] / n]
-    });
+    let c = points
+        .iter()
+        .fold(Vector3::zeros(), |a, p| a + Vector3::from(*p) / n);
     normals(points, &GridIndex::new(points), NORMAL_NEIGHBOURS)
         .into_iter()
         .zip(points)
         .map(|(m, p)| {
-            if dot(m, sub(*p, c)) < 0.0 {
-                [-m[0], -m[1], -m[2]]
+            let m = Vector3::from(m);
+            let m = if m.dot(&(Vector3::from(*p) - c)) < 0.0 {
+                -m
             } else {
                 m
-            }
+            };
+            m.into()
         })
         .collect()
-}
-
-fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
-fn scale(a: [f32; 3], s: f32) -> [f32; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
 }
 
 fn bin(x: f32, lo: f32, hi: f32) -> usize {
@@ -92,7 +76,10 @@ pub fn fpfh(points: &[[f32; 3]], normals: &[[f32; 3]], radius: f32) -> Vec<Fpfh>
             near
         })
         .collect();
-    // simplified point feature histograms: the Darboux-frame angles of each point's pairs
+    let point = |i: usize| Vector3::from(points[i]);
+    let normal = |i: usize| Vector3::from(normals[i]);
+    // simplified point feature histograms (each normalised): the Darboux-frame angles of each
+    // point's pairs
     let spfh: Vec<Fpfh> = neighbours
         .par_iter()
         .enumerate()
@@ -100,33 +87,32 @@ pub fn fpfh(points: &[[f32; 3]], normals: &[[f32; 3]], radius: f32) -> Vec<Fpfh>
             let mut h = [0.0f32; FPFH_LEN];
             for &(j, d2) in near {
                 let j = j as usize;
-                let d = scale(sub(points[j], points[i]), 1.0 / d2.sqrt());
+                let d = (point(j) - point(i)) * (1.0 / d2.sqrt());
                 // the frame sits on the point whose normal is closer to the line between them
-                let (u, other, d) = if dot(normals[i], d).abs() >= dot(normals[j], d).abs() {
-                    (normals[i], normals[j], d)
+                let (u, other, d) = if normal(i).dot(&d).abs() >= normal(j).dot(&d).abs() {
+                    (normal(i), normal(j), d)
                 } else {
-                    (normals[j], normals[i], scale(d, -1.0))
+                    (normal(j), normal(i), -d)
                 };
-                let v = cross(u, d);
-                let v_len = dot(v, v).sqrt();
+                let v = u.cross(&d);
+                let v_len = v.norm();
                 if v_len < 1e-9 {
                     continue;
                 }
-                let v = scale(v, 1.0 / v_len);
-                let w = cross(u, v);
-                h[bin(dot(v, other), -1.0, 1.0)] += 1.0;
-                h[BINS + bin(dot(u, d), -1.0, 1.0)] += 1.0;
+                let v = v * (1.0 / v_len);
+                let w = u.cross(&v);
+                h[bin(v.dot(&other), -1.0, 1.0)] += 1.0;
+                h[BINS + bin(u.dot(&d), -1.0, 1.0)] += 1.0;
                 h[2 * BINS
                     + bin(
-                        dot(w, other).atan2(dot(u, other)),
+                        w.dot(&other).atan2(u.dot(&other)),
                         -std::f32::consts::PI,
                         std::f32::consts::PI,
                     )] += 1.0;
             }
-            h
+            normalised(h)
         })
         .collect();
-    let spfh: Vec<Fpfh> = spfh.into_par_iter().map(normalised).collect();
     neighbours
         .par_iter()
         .enumerate()
@@ -279,7 +265,7 @@ pub fn ransac_poses(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{UnitQuaternion, Vector3};
+    use nalgebra::UnitQuaternion;
 
     /// An ellipsoid with bumps: no symmetry, so one pose aligns it.
     fn body() -> Vec<[f32; 3]> {

@@ -1239,9 +1239,10 @@ fn settle(
 impl RcpPoseEstimator {
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp_searched_from`] its pose
     /// and the pose of point-to-point ICP from identity (when ICP finds one), as
-    /// [`RcpPoseEstimator::search_options`] say (stride, early answer, far slides, feature search). Measured on two
-    /// selection splits of 30 pairs (seeds 3000000 and 5000000, 7 iterations), mean Error(R)
-    /// with the single-axis restarts only (session 7): from the network's pose alone 2.07 and
+    /// [`RcpPoseEstimator::search_options`] say (stride, early answer, far slides, feature
+    /// search). Measured on two selection splits of 30 pairs (seeds 3000000 and 5000000, 7
+    /// iterations), mean Error(R) with the single-axis restarts only (session 7): from the
+    /// network's pose alone 2.07 and
     /// 2.81 deg, from ICP's alone 7.08 and 8.50, from both 1.64 and 1.66 (Error(t) 0.043 and
     /// 0.044, 2 and 1 pairs over 5 deg); with session 8's grid turns of the network's pose and the
     /// rotation range ([`ROTATION_RANGE_SLACK_DEG`]) 0.77 and 1.18 (Error(t) 0.022 and 0.050,
