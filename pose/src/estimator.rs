@@ -23,6 +23,8 @@ pub struct RcpPoseEstimator {
     /// [`RcpPoseEstimator::set_search_stride`], [`RcpPoseEstimator::set_early_accept`],
     /// [`RcpPoseEstimator::set_far_slides`] and [`RcpPoseEstimator::set_feature_search`].
     search: SearchOptions,
+    /// [`RcpPoseEstimator::set_feature_start`].
+    feature_start: bool,
 }
 
 impl RcpPoseEstimator {
@@ -34,6 +36,7 @@ impl RcpPoseEstimator {
             mode: w.config.inference_mode(),
             rotation_range_deg: default_rotation_range_deg(),
             search: SearchOptions::SERVED,
+            feature_start: false,
         })
     }
 
@@ -51,6 +54,7 @@ impl RcpPoseEstimator {
             mode: cfg.inference_mode(),
             rotation_range_deg: default_rotation_range_deg(),
             search: SearchOptions::SERVED,
+            feature_start: false,
         })
     }
 
@@ -72,6 +76,13 @@ impl RcpPoseEstimator {
     pub fn set_distance_kernel(&mut self, c: f32) -> Result<(), PoseError> {
         self.net
             .set_distance_kernel(c)
+            .map_err(|e| PoseError::Input(e.to_string()))
+    }
+
+    /// Overrides the weights' [`PoseConfig::residual_scale`] (0 = the residual head unused).
+    pub fn set_residual_scale(&mut self, scale: f64) -> Result<(), PoseError> {
+        self.net
+            .set_residual_scale(scale)
             .map_err(|e| PoseError::Input(e.to_string()))
     }
 
@@ -138,6 +149,25 @@ impl RcpPoseEstimator {
         self.search.feature_search = on;
     }
 
+    /// The network also iterates from the pose matched FPFH features give
+    /// ([`feature_hypotheses`], the most inliers, within the rotation range) and keeps the run
+    /// whose final pose has the lower [`crate::net::trimmed_alignment_cost`]. That start does
+    /// not depend on how far the pair is turned, where the network's own initial pose does.
+    /// Off by default: the paper's network starts from its own feature matching. Session 18,
+    /// selection split 9000000-9000099 (7 iterations, `pose_start_served`): the network alone
+    /// from 20.81 and 16.61 deg to 7.59 and 8.20 (two halves of 50 pairs), for about 0.5 s more;
+    /// the served refinement's answers stay as good as they were (0.49 / 0.0030 and 0.52 /
+    /// 0.0035 either way). Pairs whose features give no hypothesis run from the network's
+    /// start alone.
+    pub fn set_feature_start(&mut self, on: bool) {
+        self.feature_start = on;
+    }
+
+    /// Whether the network also iterates from matched features ([`Self::set_feature_start`]).
+    pub fn feature_start(&self) -> bool {
+        self.feature_start
+    }
+
     /// How [`RcpPoseEstimator::pose_refined_by_plane_icp`] searches.
     pub fn search_options(&self) -> SearchOptions {
         self.search
@@ -163,15 +193,54 @@ impl RcpPoseEstimator {
         tgt: &[[f32; 3]],
         iterations: usize,
     ) -> Result<RigidTransform, PoseError> {
-        let out = self
-            .net
-            .forward(src, tgt, iterations, self.mode)
-            .map_err(|e| PoseError::Input(e.to_string()))?;
-        out.poses
+        self.forward_in_frame(src, tgt, iterations)?
+            .poses
             .last()
             .expect("at least the initial pose")
             .to_rigid()
             .map_err(PoseError::Candle)
+    }
+
+    /// The network's run on clouds in their frame: from its own initial pose, and with
+    /// [`Self::set_feature_start`] also from matched features, the run whose final pose costs
+    /// less.
+    fn forward_in_frame(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+    ) -> Result<crate::net::PoseOutput, PoseError> {
+        let input = |e: candle_core::Error| PoseError::Input(e.to_string());
+        let own = self
+            .net
+            .forward(src, tgt, iterations, self.mode)
+            .map_err(input)?;
+        if !self.feature_start {
+            return Ok(own);
+        }
+        let Some((start, _)) = feature_hypotheses(src, tgt, self.rotation_range_deg)
+            .into_iter()
+            .next()
+        else {
+            return Ok(own);
+        };
+        let matched = self
+            .net
+            .forward_from(src, tgt, iterations, self.mode, &start)
+            .map_err(input)?;
+        let index = rcp_geom::GridIndex::new(tgt);
+        let cost = |out: &crate::net::PoseOutput| -> Result<f32, PoseError> {
+            let last = out.poses.last().expect("a pose").to_rigid()?;
+            Ok(crate::net::trimmed_alignment_cost(
+                &last.apply_all(src),
+                &index,
+            ))
+        };
+        Ok(if cost(&matched)? < cost(&own)? {
+            matched
+        } else {
+            own
+        })
     }
 
     /// [`Self::poses`] with every iteration's Kabsch confidences replaced by the true overlap
@@ -205,10 +274,7 @@ impl RcpPoseEstimator {
         iterations: usize,
     ) -> Result<Vec<RigidTransform>, PoseError> {
         let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
-        let out = self
-            .net
-            .forward(&src, &tgt, iterations, self.mode)
-            .map_err(|e| PoseError::Input(e.to_string()))?;
+        let out = self.forward_in_frame(&src, &tgt, iterations)?;
         rigid_poses(&out, &frame)
     }
 }
@@ -1183,19 +1249,7 @@ fn feature_search(
     ranking: &CutRanking,
     range_deg: f64,
 ) -> Option<RigidTransform> {
-    let sample = |points: &[[f32; 3]]| -> Vec<[f32; 3]> {
-        let stride = points.len().div_ceil(FEATURE_POINTS).max(1);
-        points.iter().step_by(stride).copied().collect()
-    };
-    let (src, tgt) = (sample(clouds.src), sample(clouds.target.points));
-    let describe = |points: &[[f32; 3]]| {
-        rcp_geom::fpfh(points, &rcp_geom::outward_normals(points), FEATURE_RADIUS)
-    };
-    let (src_features, tgt_features) = rayon::join(|| describe(&src), || describe(&tgt));
-    let matches = rcp_geom::feature_matches(&src_features, &tgt_features);
-    let hypotheses = rcp_geom::ransac_poses(&src, &tgt, &matches, &FEATURE_RANSAC, &|t| {
-        within_range(t, range_deg)
-    });
+    let hypotheses = feature_hypotheses(clouds.src, clouds.target.points, range_deg);
     if hypotheses.is_empty() {
         return None;
     }
@@ -1204,6 +1258,30 @@ fn feature_search(
         .map(|(h, _)| ranking.refine(h))
         .collect();
     Some(settle(clouds, hulls, &candidates, range_deg))
+}
+
+/// The [`FEATURE_RANSAC`] hypotheses (motion, inliers; the most inliers first) of FPFH
+/// features matched between even samples of at most [`FEATURE_POINTS`] points of `src` and
+/// `tgt` (clouds in the trained frame), turned at most `range_deg` about each axis.
+/// Rotation-invariant: they do not depend on how far the pair is turned.
+pub fn feature_hypotheses(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    range_deg: f64,
+) -> Vec<(RigidTransform, usize)> {
+    let sample = |points: &[[f32; 3]]| -> Vec<[f32; 3]> {
+        let stride = points.len().div_ceil(FEATURE_POINTS).max(1);
+        points.iter().step_by(stride).copied().collect()
+    };
+    let (src, tgt) = (sample(src), sample(tgt));
+    let describe = |points: &[[f32; 3]]| {
+        rcp_geom::fpfh(points, &rcp_geom::outward_normals(points), FEATURE_RADIUS)
+    };
+    let (src_features, tgt_features) = rayon::join(|| describe(&src), || describe(&tgt));
+    let matches = rcp_geom::feature_matches(&src_features, &tgt_features);
+    rcp_geom::ransac_poses(&src, &tgt, &matches, &FEATURE_RANSAC, &|t| {
+        within_range(t, range_deg)
+    })
 }
 
 /// The answer among `candidates` (pose, cost): the lowest cost within `range_deg`
@@ -1867,5 +1945,72 @@ mod tests {
                 .unwrap();
         assert_eq!(served.path, SearchPath::FeatureMatched);
         assert_lands_on(&truth, &served.pose, 1.0);
+    }
+
+    /// 9000042 and 9000075 (selection split): the network from its own start ends 49 and 86 deg
+    /// off; from the features' start it ends within 2.5 deg (1.7 and 0.2 measured), and that run
+    /// costs less, so it is the answer.
+    #[test]
+    fn the_feature_start_brings_back_the_network_where_its_own_start_turns_it_away() {
+        let mut est = shipped();
+        assert!(!est.feature_start(), "off by default");
+        for seed in [9_000_042, 9_000_075] {
+            let p = generate_pose_pair(ShapeSplit::Validation, seed);
+            let truth = crate::train::transform_of(&p).unwrap();
+            est.set_feature_start(false);
+            let own = est.pose(&p.src, &p.tgt, 7).unwrap();
+            let off = truth.inverse().compose(&own).angle_degrees();
+            assert!(
+                off > 30.0,
+                "{seed}: the case needs the feature start ({off} deg off)"
+            );
+            est.set_feature_start(true);
+            let both = est.pose(&p.src, &p.tgt, 7).unwrap();
+            let off = truth.inverse().compose(&both);
+            assert!(
+                off.angle_degrees() < 2.5 && off.translation.norm() < 0.05,
+                "{seed}: {} deg, {} off",
+                off.angle_degrees(),
+                off.translation.norm()
+            );
+            // the per-iteration track ends on the same pose
+            let track = est.poses(&p.src, &p.tgt, 7).unwrap();
+            assert_eq!(track.len(), 8);
+            let last = track.last().unwrap();
+            assert!(last.inverse().compose(&both).angle_degrees() < 1e-6);
+        }
+    }
+
+    /// With the residual head's scale 0 every pose is its iteration's auxiliary pose; with the
+    /// shipped scale the head moves it (0.91 deg from the truth before the head, 3.4 after, one
+    /// iteration from the truth on the selection split 9000000, session 18). Bad scales are
+    /// refused.
+    #[test]
+    fn a_zero_residual_scale_leaves_each_pose_the_auxiliary_pose() {
+        let pair = generate_pose_pair(ShapeSplit::Validation, 5);
+        let mut est = shipped();
+        for bad in [f64::NAN, -0.1, f64::INFINITY] {
+            assert!(est.set_residual_scale(bad).is_err(), "{bad} accepted");
+        }
+        let apart = |est: &RcpPoseEstimator| -> f64 {
+            let out = est
+                .net()
+                .forward(&pair.src, &pair.tgt, 2, est.mode())
+                .unwrap();
+            out.poses[1..]
+                .iter()
+                .zip(&out.auxiliary)
+                .map(|(p, a)| {
+                    let (p, a) = (p.to_rigid().unwrap(), a.to_rigid().unwrap());
+                    let d = p.inverse().compose(&a);
+                    d.angle_degrees().max(d.translation.norm())
+                })
+                .fold(0.0, f64::max)
+        };
+        let d = apart(&est);
+        assert!(d > 1e-3, "the head did not move the pose ({d})");
+        est.set_residual_scale(0.0).unwrap();
+        let d = apart(&est);
+        assert!(d < 1e-4, "the head still moved the pose ({d})");
     }
 }

@@ -98,6 +98,9 @@ pub struct EvalReport {
     pub point_to_plane: bool,
     pub distance_kernel: f32,
     pub second_start: bool,
+    /// the network also iterated from matched FPFH features and kept the cheaper run
+    /// (`--feature-start`)
+    pub feature_start: bool,
     pub model: Summary,
     pub icp: Summary,
     pub mean_model_ms: f64,
@@ -303,6 +306,7 @@ pub fn evaluate_with(
         point_to_plane: est.net().config().point_to_plane,
         distance_kernel: est.net().config().distance_kernel,
         second_start: est.net().config().second_start,
+        feature_start: est.feature_start(),
         model: summarise(&results.iter().map(|r| r.model).collect::<Vec<_>>()),
         icp: summarise(&results.iter().map(|r| r.icp).collect::<Vec<_>>()),
         mean_model_ms: results.iter().map(|r| r.model_ms).sum::<f64>() / n,
@@ -356,7 +360,7 @@ pub fn format_table(r: &EvalReport) -> String {
         )
     };
     let mut out = format!(
-        "{} pairs, model {} with {} iterations{}; auxiliary pose {}, distance kernel {}, {}\n\n",
+        "{} pairs, model {} with {} iterations{}; auxiliary pose {}, distance kernel {}, {}{}\n\n",
         r.model.pairs,
         r.weights,
         r.iterations,
@@ -378,6 +382,11 @@ pub fn format_table(r: &EvalReport) -> String {
             "two starts (the network's and ICP's)"
         } else {
             "the network's start"
+        },
+        if r.feature_start {
+            ", and the start matched FPFH features give (the cheaper run kept)"
+        } else {
+            ""
         }
     );
     out += "| method | MAE(R) deg | MAE(t) | Error(R) deg | Error(t) | median Error(R) | median Error(t) | ms/pair |\n";
@@ -512,6 +521,11 @@ pub struct EvalPoseArgs {
     /// what the weights' metadata says
     #[arg(long)]
     pub point_to_plane: Option<bool>,
+    /// The network also iterates from the pose matched FPFH features give and keeps the
+    /// better-aligned run, as `rcpd --pose-feature-start` (default false). Not with
+    /// `--oracle-confidence`, which runs from the network's start
+    #[arg(long, value_name = "BOOL")]
+    pub feature_start: Option<bool>,
     /// Iterate also from ICP's start and keep the better-aligned pose (`true`), or not
     /// (`false`), instead of what the weights' metadata says
     #[arg(long)]
@@ -577,6 +591,14 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     if let Some(on) = args.second_start {
         est.set_second_start(on);
+    }
+    if let Some(on) = args.feature_start {
+        if on && args.oracle_confidence {
+            bail!(
+                "--feature-start true and --oracle-confidence: the diagnostic runs from the network's start only"
+            );
+        }
+        est.set_feature_start(on);
     }
     eprintln!(
         "batch norms: {}",

@@ -96,6 +96,25 @@ impl Default for PoseConfig {
     }
 }
 
+/// How a forward departs from the served one ([`Variant::SERVED`]).
+#[derive(Clone, Copy)]
+struct Variant<'a> {
+    /// `false` keeps the differentiable candle path of the point-wise attention in every mode.
+    fused_attention: bool,
+    /// Kabsch confidences of every iteration given instead of the network's.
+    confidences: Option<ConfidenceOverride<'a>>,
+    /// The iterations' start instead of the network's initial pose.
+    start: Option<&'a rcp_geom::RigidTransform>,
+}
+
+impl Variant<'_> {
+    const SERVED: Self = Self {
+        fused_attention: true,
+        confidences: None,
+        start: None,
+    };
+}
+
 /// A flow at some of the source's points, both `[n, 3]`.
 #[derive(Clone, Debug)]
 pub struct FlowAtPoints {
@@ -335,6 +354,16 @@ impl RcpPoseNet {
         self.cfg.point_to_plane = on;
     }
 
+    /// Sets [`PoseConfig::residual_scale`] (finite, >= 0; 0 = every pose is the auxiliary pose,
+    /// the residual head unused).
+    pub fn set_residual_scale(&mut self, scale: f64) -> Result<()> {
+        if !(scale.is_finite() && scale >= 0.0) {
+            bail!("residual scale {scale}: give a finite value >= 0");
+        }
+        self.cfg.residual_scale = scale;
+        Ok(())
+    }
+
     /// Sets [`PoseConfig::second_start`] (inference only, no weights).
     pub fn set_second_start(&mut self, on: bool) {
         self.cfg.second_start = on;
@@ -349,7 +378,26 @@ impl RcpPoseNet {
         iterations: usize,
         mode: Mode,
     ) -> Result<PoseOutput> {
-        self.forward_attention(src, tgt, iterations, mode, true, None)
+        self.forward_attention(src, tgt, iterations, mode, Variant::SERVED)
+    }
+
+    /// [`Self::forward`] with the iterations started from `start` instead of the pose the
+    /// network's feature matching gives (which is still reported first in the matched flow):
+    /// e.g. a rotation-invariant start from matched geometric features. Without the second
+    /// start.
+    pub fn forward_from(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+        mode: Mode,
+        start: &rcp_geom::RigidTransform,
+    ) -> Result<PoseOutput> {
+        let variant = Variant {
+            start: Some(start),
+            ..Variant::SERVED
+        };
+        self.forward_attention(src, tgt, iterations, mode, variant)
     }
 
     /// [`Self::forward`] with the Kabsch confidences of every iteration taken from
@@ -362,20 +410,28 @@ impl RcpPoseNet {
         mode: Mode,
         confidences: ConfidenceOverride,
     ) -> Result<PoseOutput> {
-        self.forward_attention(src, tgt, iterations, mode, true, Some(confidences))
+        let variant = Variant {
+            confidences: Some(confidences),
+            ..Variant::SERVED
+        };
+        self.forward_attention(src, tgt, iterations, mode, variant)
     }
 
-    /// [`Self::forward`]; `fused_attention: false` keeps the differentiable candle path of the
-    /// point-wise attention in every mode (the reference the fused pass is tested against).
+    /// [`Self::forward`] as `variant` says (`fused_attention: false` is the reference the
+    /// fused pass is tested against).
     fn forward_attention(
         &self,
         src: &[[f32; 3]],
         tgt: &[[f32; 3]],
         iterations: usize,
         mode: Mode,
-        fused_attention: bool,
-        confidences: Option<ConfidenceOverride>,
+        variant: Variant,
     ) -> Result<PoseOutput> {
+        let Variant {
+            fused_attention,
+            confidences,
+            start,
+        } = variant;
         if iterations > MAX_ITERATIONS {
             bail!("iterations: {iterations} requested, at most {MAX_ITERATIONS}");
         }
@@ -403,8 +459,12 @@ impl RcpPoseNet {
         let n4 = l.p4.len();
         let uniform = Tensor::ones((n4, 1), dt, &Device::Cpu)?;
         let prior = (self.init_prior_logit.exp()? + 1.0)?.log()?; // softplus, 0.69 at start
-        let initial =
-            weighted_kabsch_with_prior(&l.t4, &(&l.t4 + &flow_lr)?, &uniform, Some(&prior))?;
+        let initial = match start {
+            Some(t) => PoseTensors::from_rigid(t, dt)?,
+            None => {
+                weighted_kabsch_with_prior(&l.t4, &(&l.t4 + &flow_lr)?, &uniform, Some(&prior))?
+            }
+        };
         if iterations == 0 {
             return Ok(PoseOutput {
                 poses: vec![initial],
@@ -449,7 +509,7 @@ impl RcpPoseNet {
             mut auxiliary,
             mut confidence_logits,
         } = self.iterate(&run, initial, iterations)?;
-        if self.cfg.second_start && mode != Mode::Train {
+        if self.cfg.second_start && mode != Mode::Train && start.is_none() {
             // ICP's start: identity rotation, centroid onto centroid
             let shift = (tp.levels.t1.mean_keepdim(0)? - l.t1.mean_keepdim(0)?)?;
             let start = PoseTensors {
@@ -907,7 +967,16 @@ mod tests {
             for mode in [Mode::Eval, Mode::EvalInputStats] {
                 let fused = net.forward(&pair.src, &pair.tgt, 3, mode).unwrap();
                 let reference = net
-                    .forward_attention(&pair.src, &pair.tgt, 3, mode, false, None)
+                    .forward_attention(
+                        &pair.src,
+                        &pair.tgt,
+                        3,
+                        mode,
+                        Variant {
+                            fused_attention: false,
+                            ..Variant::SERVED
+                        },
+                    )
                     .unwrap();
                 let all = |o: &PoseOutput| -> Vec<f32> {
                     o.poses
@@ -941,5 +1010,58 @@ mod tests {
                 assert!(first.iter().zip(last).any(|(x, y)| (x - y).abs() > 1e-4));
             }
         }
+    }
+
+    /// A pose track as plain numbers: rotation then translation of every pose.
+    fn track(poses: &[PoseTensors]) -> Vec<f32> {
+        poses
+            .iter()
+            .flat_map(|p| {
+                let r = p.to_rigid().unwrap();
+                let m = r.rotation.to_rotation_matrix();
+                let numbers: Vec<f32> = m
+                    .matrix()
+                    .iter()
+                    .chain(r.translation.iter())
+                    .map(|&x| x as f32)
+                    .collect();
+                numbers
+            })
+            .collect()
+    }
+
+    fn largest_difference(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn iterations_from_a_given_start_begin_there_and_follow_the_same_steps() {
+        let pair = generate_pose_pair(ShapeSplit::Validation, 5);
+        let (net, _vm) = new_trainable(&PoseConfig::training_start(), 9, DType::F32).unwrap();
+        let own = net.forward(&pair.src, &pair.tgt, 2, Mode::Eval).unwrap();
+        // from the network's own initial pose: the same track
+        let start = own.poses[0].to_rigid().unwrap();
+        let again = net
+            .forward_from(&pair.src, &pair.tgt, 2, Mode::Eval, &start)
+            .unwrap();
+        let d = largest_difference(&track(&own.poses), &track(&again.poses));
+        assert!(d < 1e-5, "max difference {d}");
+        // from another start: that start first, and other poses after it
+        let other = rcp_geom::RigidTransform::new(
+            rcp_geom::nalgebra::UnitQuaternion::from_euler_angles(0.3, -0.2, 0.1),
+            rcp_geom::nalgebra::Vector3::new(0.1, 0.0, -0.2),
+        );
+        let moved = net
+            .forward_from(&pair.src, &pair.tgt, 2, Mode::Eval, &other)
+            .unwrap();
+        let first = moved.poses[0].to_rigid().unwrap();
+        assert!(first.rotation.angle_to(&other.rotation) < 1e-5);
+        assert!((first.translation - other.translation).norm() < 1e-5);
+        assert_eq!(moved.poses.len(), 3);
+        assert!(largest_difference(&track(&own.poses), &track(&moved.poses)) > 1e-3);
     }
 }

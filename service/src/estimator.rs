@@ -179,6 +179,9 @@ pub struct EstimatorOptions {
     /// The plane refinement matches FPFH features when every search's answer breaks the
     /// crops' cut (`rcp_pose::estimator::SearchOptions::feature_search`).
     pub pose_feature_search: bool,
+    /// The registration network also iterates from matched FPFH features and keeps the
+    /// cheaper run (`rcp_pose::RcpPoseEstimator::set_feature_start`).
+    pub pose_feature_start: bool,
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
@@ -201,6 +204,7 @@ impl Default for EstimatorOptions {
             pose_early_accept: rcp_pose::estimator::SearchOptions::SERVED.early_accept,
             pose_far_slides: rcp_pose::estimator::SearchOptions::SERVED.far_slides,
             pose_feature_search: rcp_pose::estimator::SearchOptions::SERVED.feature_search,
+            pose_feature_start: false,
             pose_second_start: None,
             icp: crate::icp::IcpSettings::default(),
         }

@@ -115,6 +115,15 @@ struct Args {
     /// (depth-camera views), which would pay for it in vain.
     #[arg(long, value_name = "BOOL", default_value_t = true, action = clap::ArgAction::Set)]
     pose_feature_search: bool,
+    /// `true`: the registration network also iterates from the pose matched FPFH features give
+    /// (rotation-invariant; the most RANSAC inliers within `--pose-rotation-range`, as
+    /// `--pose-feature-search` draws them) and answers with the run of lower trimmed alignment
+    /// cost. About 0.5 s more per request on one thread. On 100 selection pairs the network
+    /// alone went from 18.7 to 7.9 deg (Error(R)); after `--pose-refine plane` the answers were
+    /// as good as without it. For `--pose-refine none|icp`. `false` (default): the network's
+    /// own start, as in the paper.
+    #[arg(long, value_name = "BOOL", default_value_t = false, action = clap::ArgAction::Set)]
+    pose_feature_start: bool,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
     /// pose, at twice the cost; `false`: the network's own start only. Default: what the pose
@@ -247,7 +256,7 @@ fn main() -> ExitCode {
     // What follows the networks, for an operator reading the log (the wire has no field).
     let refinements = match config.estimator {
         EstimatorKind::Rcp => format!(
-            " flow_refine={}{} pose_refine={}{}",
+            " flow_refine={}{} pose_refine={}{} feature_start={}",
             args.flow_refine
                 .to_possible_value()
                 .expect("a value")
@@ -276,7 +285,8 @@ fn main() -> ExitCode {
                 )
             } else {
                 String::new()
-            }
+            },
+            args.pose_feature_start
         ),
         EstimatorKind::Icp => String::new(),
     };
@@ -320,6 +330,7 @@ fn estimator_options(args: &Args) -> EstimatorOptions {
         pose_early_accept: args.pose_early_accept,
         pose_far_slides: args.pose_far_slides,
         pose_feature_search: args.pose_feature_search,
+        pose_feature_start: args.pose_feature_start,
         pose_second_start: args.pose_second_start,
         icp: IcpSettings {
             max_iterations: args.icp_max_iterations,
@@ -356,5 +367,8 @@ mod tests {
         assert!(!estimator_options(&far_off).pose_far_slides);
         let features_off = Args::parse_from(["rcpd", "--pose-feature-search", "false"]);
         assert!(!estimator_options(&features_off).pose_feature_search);
+        let start_on = Args::parse_from(["rcpd", "--pose-feature-start", "true"]);
+        assert!(estimator_options(&start_on).pose_feature_start);
+        assert!(Args::try_parse_from(["rcpd", "--pose-feature-start", "maybe"]).is_err());
     }
 }

@@ -96,6 +96,7 @@ impl RcpEstimator {
         pose.set_early_accept(options.pose_early_accept);
         pose.set_far_slides(options.pose_far_slides);
         pose.set_feature_search(options.pose_feature_search);
+        pose.set_feature_start(options.pose_feature_start);
         Ok(Self {
             flow,
             pose,

@@ -547,6 +547,35 @@ fn rcpd_matches_features_where_every_search_stays_doubted_unless_told_not_to() {
     );
 }
 
+/// Validation pair 9000075, which the network from its own start leaves 86 deg off: with
+/// `--pose-refine none` the default daemon (`feature_start=false` in its ready line) serves
+/// that, and `--pose-feature-start true` (shown in the ready line) serves the network's run
+/// from matched FPFH features, within 2.5 degrees and 0.05.
+#[test]
+fn rcpd_starts_the_network_from_matched_features_when_told() {
+    let served = |value| {
+        let (pose, error) = pose_served_with(
+            ("--pose-feature-start", "feature_start"),
+            value,
+            "false",
+            &["--pose-refine", "none"],
+            9_000_075,
+        );
+        assert!(!pose.refined && !pose.cut_doubted && !pose.starts_agreed);
+        error
+    };
+    let (rot, off) = served(None);
+    assert!(
+        rot > 30.0,
+        "the case needs the feature start: {rot} deg, {off} off"
+    );
+    let (rot, off) = served(Some("true"));
+    assert!(
+        rot < 2.5 && off < 0.05,
+        "feature start: {rot} deg, {off} off"
+    );
+}
+
 /// Degenerate clouds (every point the same, all points on one line, a flat grid) reach the
 /// networks and both refinements: each request gets a finite answer or a typed refusal, and
 /// the daemon keeps serving a normal request afterwards.
