@@ -2,6 +2,11 @@
 //! with a plain matmul measured in the same run as the reference rate. Criterion's throughput is
 //! set to the stage's floating-point operations, so "elem/s" reads as FLOP/s.
 //!
+//! `model/pose`: the shipped registration network (`rcp_pose::RcpPoseEstimator::pose`, 7
+//! iterations) on a 2048-point validation pair, from its own initial pose (`own-start`) and
+//! also from matched FPFH features, the cheaper run kept (`feature-start`, `rcpd
+//! --pose-feature-start true`).
+//!
 //! `cargo bench -p rcp-benches --bench model` (MIMALLOC_PURGE_DELAY=-1 keeps freed pages).
 
 use candle_core::{DType, Device, Tensor};
@@ -103,5 +108,22 @@ fn stages(c: &mut Criterion) {
     let _ = points_tensor(&src, DType::F32);
 }
 
-criterion_group!(benches, matmul_reference, stages);
+fn pose(c: &mut Criterion) {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/rcp-pose.safetensors");
+    let mut est =
+        rcp_pose::RcpPoseEstimator::from_safetensors(&path).expect("shipped pose weights");
+    let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, 1_000_000);
+    let mut g = c.benchmark_group("model/pose");
+    g.sample_size(10).measurement_time(Duration::from_secs(10));
+    for (name, on) in [("own-start", false), ("feature-start", true)] {
+        est.set_feature_start(on);
+        g.bench_function(format!("{name}/2048, 7 iterations"), |b| {
+            b.iter(|| black_box(est.pose(&pair.src, &pair.tgt, 7).unwrap()))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, matmul_reference, stages, pose);
 criterion_main!(benches);

@@ -155,7 +155,8 @@ impl RcpPoseEstimator {
     /// not depend on how far the pair is turned, where the network's own initial pose does.
     /// Off by default: the paper's network starts from its own feature matching. Session 18,
     /// selection split 9000000-9000099 (7 iterations, `pose_start_served`): the network alone
-    /// from 20.81 and 16.61 deg to 7.59 and 8.20 (two halves of 50 pairs), for about 0.5 s more;
+    /// from 20.81 and 16.61 deg to 7.59 and 8.20 (two halves of 50 pairs), for about 0.4 s more
+    /// on one thread (criterion `model/pose`: 0.62 s against 0.22 s);
     /// the served refinement's answers stay as good as they were (0.49 / 0.0030 and 0.52 /
     /// 0.0035 either way). Pairs whose features give no hypothesis run from the network's
     /// start alone.

@@ -118,10 +118,10 @@ struct Args {
     /// `true`: the registration network also iterates from the pose matched FPFH features give
     /// (rotation-invariant; the most RANSAC inliers within `--pose-rotation-range`, as
     /// `--pose-feature-search` draws them) and answers with the run of lower trimmed alignment
-    /// cost. About 0.5 s more per request on one thread. On 100 selection pairs the network
-    /// alone went from 18.7 to 7.9 deg (Error(R)); after `--pose-refine plane` the answers were
-    /// as good as without it. For `--pose-refine none|icp`. `false` (default): the network's
-    /// own start, as in the paper.
+    /// cost. About 0.4 s more per request on one thread (criterion `model/pose`). On the
+    /// reported 50 pairs the network alone goes from 19.3 to 6.0 deg (Error(R)); after
+    /// `--pose-refine plane` the answers are as good as without it, so it serves `--pose-refine
+    /// none`. `false` (default): the network's own start, as in the paper.
     #[arg(long, value_name = "BOOL", default_value_t = false, action = clap::ArgAction::Set)]
     pose_feature_start: bool,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
