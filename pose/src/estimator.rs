@@ -151,15 +151,16 @@ impl RcpPoseEstimator {
 
     /// The network also iterates from the pose matched FPFH features give
     /// ([`feature_hypotheses`], the most inliers, within the rotation range) and keeps the run
-    /// whose final pose has the lower [`crate::net::trimmed_alignment_cost`]. That start does
-    /// not depend on how far the pair is turned, where the network's own initial pose does.
-    /// Off by default: the paper's network starts from its own feature matching. Session 18,
-    /// selection split 9000000-9000099 (7 iterations, `pose_start_served`): the network alone
+    /// whose final pose has the lower [`crate::net::trimmed_alignment_cost`] (with 0
+    /// iterations: the cheaper of its initial pose and the hypothesis). That start does not
+    /// depend on how far the pair is turned, where the network's own initial pose does. Off by
+    /// default: the paper's network starts from its own feature matching. Session 18, selection
+    /// split 9000000-9000099 (7 iterations, `SERVED=1 pose_feature_start`): the network alone
     /// from 20.81 and 16.61 deg to 7.59 and 8.20 (two halves of 50 pairs), for about 0.4 s more
-    /// on one thread (criterion `model/pose`: 0.62 s against 0.22 s);
-    /// the served refinement's answers stay as good as they were (0.49 / 0.0030 and 0.52 /
-    /// 0.0035 either way). Pairs whose features give no hypothesis run from the network's
-    /// start alone.
+    /// on one thread (criterion `model/pose`: 0.62 s against 0.22 s); the served refinement's
+    /// answers stay as good as they were (0.49 to 0.49 and 0.51 to 0.52 deg). Pairs whose
+    /// features give no hypothesis, or whose run from it fails, run from the network's start
+    /// alone.
     pub fn set_feature_start(&mut self, on: bool) {
         self.feature_start = on;
     }
@@ -174,7 +175,8 @@ impl RcpPoseEstimator {
         self.search
     }
 
-    /// The motion mapping `src` onto `tgt` after `iterations` iterations (0 = initial pose).
+    /// The motion mapping `src` onto `tgt` after `iterations` iterations (0 = initial pose;
+    /// with [`Self::set_feature_start`], the cheaper of it and the features' start).
     /// Clouds need 64..=32768 finite points; iterations at most 32. Clouds unlike the trained
     /// ones (far from the origin, or another size) are estimated in their [`InputFrame`].
     pub fn pose(
@@ -225,19 +227,22 @@ impl RcpPoseEstimator {
         else {
             return Ok(own);
         };
-        let matched = self
+        // the second run only ever adds an answer: where it fails, the own run stands
+        let Ok(matched) = self
             .net
             .forward_from(src, tgt, iterations, self.mode, &start)
-            .map_err(input)?;
-        let index = rcp_geom::GridIndex::new(tgt);
-        let cost = |out: &crate::net::PoseOutput| -> Result<f32, PoseError> {
-            let last = out.poses.last().expect("a pose").to_rigid()?;
-            Ok(crate::net::trimmed_alignment_cost(
-                &last.apply_all(src),
-                &index,
-            ))
+        else {
+            return Ok(own);
         };
-        Ok(if cost(&matched)? < cost(&own)? {
+        let index = rcp_geom::GridIndex::new(tgt);
+        // a pose that is not a rotation costs infinitely much; NaN costs keep the own run
+        let cost = |out: &crate::net::PoseOutput| -> f32 {
+            let last = out.poses.last().expect("at least the initial pose");
+            last.to_rigid().map_or(f32::INFINITY, |t| {
+                crate::net::trimmed_alignment_cost(&t.apply_all(src), &index)
+            })
+        };
+        Ok(if cost(&matched) < cost(&own) {
             matched
         } else {
             own
@@ -246,7 +251,8 @@ impl RcpPoseEstimator {
 
     /// [`Self::poses`] with every iteration's Kabsch confidences replaced by the true overlap
     /// ([`crate::overlap::overlap_labels`] under `truth`): the ceiling that better confidences
-    /// could reach with these weights. A diagnostic for evaluation, never for serving.
+    /// could reach with these weights. A diagnostic for evaluation, never for serving. Runs
+    /// from the network's own start whatever [`Self::set_feature_start`] says.
     pub fn poses_with_true_overlap(
         &self,
         src: &[[f32; 3]],
@@ -1398,14 +1404,14 @@ mod tests {
         );
     }
 
-    /// Validation pair 3000000 as a client in metres might send it: ten times the size, 30 m
-    /// away. Its refinement without the frame ended 69 deg off (at ten times the size about the
-    /// origin); in the frame the served pose lands as on the simulated pair.
-    #[test]
-    fn a_pair_far_away_and_ten_times_the_size_is_registered_in_the_trained_frame() {
-        let est = shipped();
-        let pair = generate_pose_pair(ShapeSplit::Validation, 3_000_000);
-        let (scale, away) = (10.0, Vector3::new(30.0, -4.0, 1.0));
+    /// Validation pair `seed` as a client in metres might send it: `scale` times the size, 30 m
+    /// away; with its true motion in that place.
+    fn placed_far_and_large(
+        seed: u64,
+        scale: f64,
+    ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, RigidTransform) {
+        let pair = generate_pose_pair(ShapeSplit::Validation, seed);
+        let away = Vector3::new(30.0, -4.0, 1.0);
         let place = |points: &[[f32; 3]]| -> Vec<[f32; 3]> {
             points
                 .iter()
@@ -1415,10 +1421,20 @@ mod tests {
                 })
                 .collect()
         };
-        let (src, tgt) = (place(&pair.src), place(&pair.tgt));
         let truth = crate::train::transform_of(&pair).unwrap();
         let r = truth.rotation;
         let placed_truth = RigidTransform::new(r, truth.translation * scale + away - r * away);
+        (place(&pair.src), place(&pair.tgt), placed_truth)
+    }
+
+    /// Validation pair 3000000 as a client in metres might send it: ten times the size, 30 m
+    /// away. Its refinement without the frame ended 69 deg off (at ten times the size about the
+    /// origin); in the frame the served pose lands as on the simulated pair.
+    #[test]
+    fn a_pair_far_away_and_ten_times_the_size_is_registered_in_the_trained_frame() {
+        let est = shipped();
+        let scale = 10.0;
+        let (src, tgt, placed_truth) = placed_far_and_large(3_000_000, scale);
         let served = est.pose_refined_by_plane_icp(&src, &tgt, 7).unwrap();
         // the translation of a motion about an origin 30 m away carries the rotation error
         // times 30 m: compare where both send the source's centre
@@ -1980,6 +1996,23 @@ mod tests {
             let last = track.last().unwrap();
             assert!(last.inverse().compose(&both).angle_degrees() < 1e-6);
         }
+        // in the caller's units and place (ten times the size, 30 m away) the features' start
+        // is drawn in the trained frame and lands alike
+        let scale = 10.0;
+        let (src, tgt, placed_truth) = placed_far_and_large(9_000_075, scale);
+        assert!(!InputFrame::for_source(&src).is_identity());
+        let placed = est.pose(&src, &tgt, 7).unwrap();
+        let centre = mean_point(&src);
+        let send = |t: &RigidTransform| t.rotation * centre + t.translation;
+        let off = (send(&placed_truth) - send(&placed)).norm();
+        let turned = placed_truth
+            .rotation
+            .angle_to(&placed.rotation)
+            .to_degrees();
+        assert!(
+            turned < 2.5 && off < 0.05 * scale,
+            "placed: {turned} deg; the source's centre {off} m off"
+        );
     }
 
     /// With the residual head's scale 0 every pose is its iteration's auxiliary pose; with the

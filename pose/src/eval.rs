@@ -306,7 +306,8 @@ pub fn evaluate_with(
         point_to_plane: est.net().config().point_to_plane,
         distance_kernel: est.net().config().distance_kernel,
         second_start: est.net().config().second_start,
-        feature_start: est.feature_start(),
+        // the true-overlap diagnostic runs from the network's own start only
+        feature_start: est.feature_start() && !opts.oracle_confidence,
         model: summarise(&results.iter().map(|r| r.model).collect::<Vec<_>>()),
         icp: summarise(&results.iter().map(|r| r.icp).collect::<Vec<_>>()),
         mean_model_ms: results.iter().map(|r| r.model_ms).sum::<f64>() / n,
@@ -563,6 +564,12 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
             rcp_model::MAX_ITERATIONS
         );
     }
+    if args.feature_start == Some(true) && args.oracle_confidence {
+        bail!(
+            "--feature-start true and --oracle-confidence: the diagnostic runs from the \
+             network's own start only"
+        );
+    }
     let mut est = RcpPoseEstimator::from_safetensors(&args.weights)
         .with_context(|| format!("loading {}", args.weights.display()))?;
     if args.bn_batch_stats || args.bn_running_stats {
@@ -593,11 +600,6 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
         est.set_second_start(on);
     }
     if let Some(on) = args.feature_start {
-        if on && args.oracle_confidence {
-            bail!(
-                "--feature-start true and --oracle-confidence: the diagnostic runs from the network's start only"
-            );
-        }
         est.set_feature_start(on);
     }
     eprintln!(
@@ -647,6 +649,39 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
 mod tests {
     use super::*;
     use crate::net::PoseConfig;
+
+    /// `--feature-start true` with `--oracle-confidence` is refused before anything loads
+    /// (the weights named do not exist); either alone gets past that check.
+    #[test]
+    fn the_feature_start_and_the_true_overlap_diagnostic_are_refused_together() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            eval: EvalPoseArgs,
+        }
+        let run = |extra: &[&str]| -> String {
+            let mut argv = vec!["rcp-eval-pose", "--sim", "val", "--count", "1"];
+            argv.extend(["--weights", "/nonexistent/rcp-pose.safetensors"]);
+            argv.extend(extra);
+            let cli = <Cli as clap::Parser>::try_parse_from(argv).unwrap();
+            format!("{:#}", run_cli(&cli.eval).unwrap_err())
+        };
+        let both = run(&["--feature-start", "true", "--oracle-confidence"]);
+        assert!(
+            both.contains("--feature-start true and --oracle-confidence"),
+            "{both}"
+        );
+        for alone in [
+            &["--feature-start", "true"][..],
+            &["--oracle-confidence"][..],
+        ] {
+            let e = run(alone);
+            assert!(
+                e.contains("/nonexistent/rcp-pose.safetensors"),
+                "{alone:?}: {e}"
+            );
+        }
+    }
 
     #[test]
     fn evaluates_folders_and_sim_pairs_with_pictures() {

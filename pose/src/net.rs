@@ -67,10 +67,10 @@ pub struct PoseConfig {
     /// confidences and flows, its value is replaced (a straight-through estimate). Off for
     /// weights without the key.
     pub point_to_plane: bool,
-    /// Inference runs the iterations twice, from the network's initial pose and from ICP's
-    /// start (identity rotation, centroids matched), and keeps the final pose with the lower
-    /// [`trimmed_alignment_cost`]. Training runs the network's start only. Off for weights
-    /// without the key. A wrong initial rotation ends in a wrong basin that the iterations do
+    /// Inference (not [`RcpPoseNet::forward_from`]) runs the iterations twice, from the
+    /// network's initial pose and from ICP's start (identity rotation, centroids matched), and
+    /// keeps the final pose with the lower [`trimmed_alignment_cost`]. Training runs the
+    /// network's start only. Off for weights without the key. A wrong initial rotation ends in a wrong basin that the iterations do
     /// not leave; session 6 measured what a second start recovers (pose/README).
     pub second_start: bool,
 }
@@ -381,10 +381,10 @@ impl RcpPoseNet {
         self.forward_attention(src, tgt, iterations, mode, Variant::SERVED)
     }
 
-    /// [`Self::forward`] with the iterations started from `start` instead of the pose the
-    /// network's feature matching gives (which is still reported first in the matched flow):
-    /// e.g. a rotation-invariant start from matched geometric features. Without the second
-    /// start.
+    /// [`Self::forward`] with the iterations started from `start` (the first pose reported)
+    /// instead of the pose the network's feature matching gives: e.g. a rotation-invariant
+    /// start from matched geometric features. The matched and initial flows are still the
+    /// network's own. Never runs the second start ([`PoseConfig::second_start`]).
     pub fn forward_from(
         &self,
         src: &[[f32; 3]],
@@ -1062,6 +1062,8 @@ mod tests {
         assert!(first.rotation.angle_to(&other.rotation) < 1e-5);
         assert!((first.translation - other.translation).norm() < 1e-5);
         assert_eq!(moved.poses.len(), 3);
-        assert!(largest_difference(&track(&own.poses), &track(&moved.poses)) > 1e-3);
+        // the iterations after it differ too
+        let d = largest_difference(&track(&own.poses[1..]), &track(&moved.poses[1..]));
+        assert!(d > 1e-3, "the iterations ignored the start ({d})");
     }
 }

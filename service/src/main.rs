@@ -77,6 +77,7 @@ struct Args {
     /// whenever one of its candidates lies there: the shipped pose network is trained up to 45
     /// (default 55 = 45 + 10 slack); on partial clouds the alignment cost alone often prefers a
     /// symmetric pose half a turn away. 180 = no preference, for clients whose clouds turn more.
+    /// Also bounds the start `--pose-feature-start` draws.
     #[arg(long, default_value_t = rcp_pose::estimator::default_rotation_range_deg(),
           value_parser = rotation_degrees)]
     pose_rotation_range: f64,
@@ -126,8 +127,9 @@ struct Args {
     pose_feature_start: bool,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
-    /// pose, at twice the cost; `false`: the network's own start only. Default: what the pose
-    /// weights' metadata says (`second_start`).
+    /// pose, at twice the cost (one run more with `--pose-feature-start true`); `false`: the
+    /// network's own start only. Default: what the pose weights' metadata says
+    /// (`second_start`).
     #[arg(long)]
     pose_second_start: Option<bool>,
     /// Largest cloud (points, each of source and target) a request may carry. Sets the size of
@@ -256,7 +258,7 @@ fn main() -> ExitCode {
     // What follows the networks, for an operator reading the log (the wire has no field).
     let refinements = match config.estimator {
         EstimatorKind::Rcp => format!(
-            " flow_refine={}{} pose_refine={}{} feature_start={}",
+            " flow_refine={}{} pose_refine={}{} feature_start={}{}",
             args.flow_refine
                 .to_possible_value()
                 .expect("a value")
@@ -286,7 +288,13 @@ fn main() -> ExitCode {
             } else {
                 String::new()
             },
-            args.pose_feature_start
+            args.pose_feature_start,
+            if args.pose_feature_start && args.pose_refine != PoseRefine::Plane {
+                // the range bounds the features' start; with plane it is shown above
+                format!(" rotation_range={}", args.pose_rotation_range)
+            } else {
+                String::new()
+            }
         ),
         EstimatorKind::Icp => String::new(),
     };

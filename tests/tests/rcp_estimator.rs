@@ -578,35 +578,52 @@ fn rcpd_starts_the_network_from_matched_features_when_told() {
 
 /// Degenerate clouds (every point the same, all points on one line, a flat grid) reach the
 /// networks and both refinements: each request gets a finite answer or a typed refusal, and
-/// the daemon keeps serving a normal request afterwards.
+/// the daemon keeps serving a normal request afterwards; also with `--pose-feature-start true`,
+/// whose FPFH features of such clouds are all alike.
 #[test]
 fn degenerate_clouds_get_an_answer_or_a_typed_error_and_the_daemon_serves_on() {
-    let service = unique_service("degenerate");
-    let _daemon = Daemon::start(&service, &["--workers", "1"]);
-    let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
-    let n = 512;
-    let same = vec![[0.5f32, -0.2, 3.0]; n];
-    let line: Vec<[f32; 3]> = (0..n).map(|i| [i as f32 * 0.01, 0.0, 5.0]).collect();
-    let flat: Vec<[f32; 3]> = (0..n)
-        .map(|i| [(i % 32) as f32 * 0.1, -1.0, 4.0 + (i / 32) as f32 * 0.1])
-        .collect();
-    for (name, cloud) in [("same", &same), ("line", &line), ("flat", &flat)] {
-        match client.flow(cloud, cloud, 7) {
-            Ok(f) => assert!(finite(&f.vectors), "{name}: non-finite flow"),
-            Err(e) => assert_eq!(e.code(), Some(ErrorCode::EstimatorFailed), "{name}: {e}"),
+    // the default daemon, and one whose pose network also starts from matched features
+    for (tag, also) in [
+        ("default", &[][..]),
+        ("features", &["--pose-feature-start", "true"]),
+    ] {
+        let service = unique_service(&format!("degenerate-{tag}"));
+        let mut args = vec!["--workers", "1"];
+        args.extend(also);
+        let _daemon = Daemon::start(&service, &args);
+        let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
+        let n = 512;
+        let same = vec![[0.5f32, -0.2, 3.0]; n];
+        let line: Vec<[f32; 3]> = (0..n).map(|i| [i as f32 * 0.01, 0.0, 5.0]).collect();
+        let flat: Vec<[f32; 3]> = (0..n)
+            .map(|i| [(i % 32) as f32 * 0.1, -1.0, 4.0 + (i / 32) as f32 * 0.1])
+            .collect();
+        for (name, cloud) in [("same", &same), ("line", &line), ("flat", &flat)] {
+            match client.flow(cloud, cloud, 7) {
+                Ok(f) => assert!(finite(&f.vectors), "{tag} {name}: non-finite flow"),
+                Err(e) => assert_eq!(
+                    e.code(),
+                    Some(ErrorCode::EstimatorFailed),
+                    "{tag} {name}: {e}"
+                ),
+            }
+            match client.pose(cloud, cloud, 7) {
+                Ok(p) => assert!(
+                    p.transform.translation.iter().all(|v| v.is_finite()),
+                    "{tag} {name}: non-finite pose"
+                ),
+                Err(e) => assert_eq!(
+                    e.code(),
+                    Some(ErrorCode::EstimatorFailed),
+                    "{tag} {name}: {e}"
+                ),
+            }
         }
-        match client.pose(cloud, cloud, 7) {
-            Ok(p) => assert!(
-                p.transform.translation.iter().all(|v| v.is_finite()),
-                "{name}: non-finite pose"
-            ),
-            Err(e) => assert_eq!(e.code(), Some(ErrorCode::EstimatorFailed), "{name}: {e}"),
-        }
+        let source = blob(2048, 5);
+        let pose = client
+            .pose(&source, &moved(&source, &motion(2)), 7)
+            .unwrap();
+        let (rot, _) = pose_error(&pose.transform, &motion(2));
+        assert!(rot < 5.0, "{tag}: the daemon still serves: {rot} deg off");
     }
-    let source = blob(2048, 5);
-    let pose = client
-        .pose(&source, &moved(&source, &motion(2)), 7)
-        .unwrap();
-    let (rot, _) = pose_error(&pose.transform, &motion(2));
-    assert!(rot < 5.0, "the daemon still serves: {rot} deg off");
 }
