@@ -156,8 +156,9 @@ impl RcpPoseEstimator {
     /// depend on how far the pair is turned, where the network's own initial pose does. Off by
     /// default: the paper's network starts from its own feature matching. Session 18, selection
     /// split 9000000-9000099 (7 iterations, `SERVED=1 pose_feature_start`): the network alone
-    /// from 20.81 and 16.61 deg to 7.59 and 8.20 (two halves of 50 pairs), for about 0.4 s more
-    /// on one thread (criterion `model/pose`: 0.62 s against 0.22 s); the served refinement's
+    /// from 20.81 and 16.61 deg to 7.59 and 8.20 (two halves of 50 pairs), for about 0.25 s more
+    /// on one thread (criterion `model/pose`: 0.47 s against 0.22 s; both runs share one pass,
+    /// [`RcpPoseNet::forward_also_from`]); the served refinement's
     /// answers stay as good as they were (0.49 to 0.49 and 0.51 to 0.52 deg). Pairs whose
     /// features give no hypothesis, or whose run from it fails, run from the network's start
     /// alone.
@@ -214,25 +215,27 @@ impl RcpPoseEstimator {
         iterations: usize,
     ) -> Result<crate::net::PoseOutput, PoseError> {
         let input = |e: candle_core::Error| PoseError::Input(e.to_string());
-        let own = self
-            .net
-            .forward(src, tgt, iterations, self.mode)
-            .map_err(input)?;
+        let own_only = || {
+            self.net
+                .forward(src, tgt, iterations, self.mode)
+                .map_err(input)
+        };
         if !self.feature_start {
-            return Ok(own);
+            return own_only();
         }
         let Some((start, _)) = feature_hypotheses(src, tgt, self.rotation_range_deg)
             .into_iter()
             .next()
         else {
-            return Ok(own);
+            return own_only();
         };
-        // the second run only ever adds an answer: where it fails, the own run stands
-        let Ok(matched) = self
+        // both runs in one pass; the second only ever adds an answer: where the pass fails,
+        // the own run alone stands (or fails as it would without the option)
+        let Ok((own, matched)) = self
             .net
-            .forward_from(src, tgt, iterations, self.mode, &start)
+            .forward_also_from(src, tgt, iterations, self.mode, &start)
         else {
-            return Ok(own);
+            return own_only();
         };
         let index = rcp_geom::GridIndex::new(tgt);
         // a pose that is not a rotation costs infinitely much; NaN costs keep the own run

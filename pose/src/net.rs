@@ -105,6 +105,9 @@ struct Variant<'a> {
     confidences: Option<ConfidenceOverride<'a>>,
     /// The iterations' start instead of the network's initial pose.
     start: Option<&'a rcp_geom::RigidTransform>,
+    /// A second run of the iterations from this start, on the same features
+    /// ([`RcpPoseNet::forward_also_from`]).
+    also_from: Option<&'a rcp_geom::RigidTransform>,
 }
 
 impl Variant<'_> {
@@ -112,6 +115,7 @@ impl Variant<'_> {
         fused_attention: true,
         confidences: None,
         start: None,
+        also_from: None,
     };
 }
 
@@ -378,7 +382,9 @@ impl RcpPoseNet {
         iterations: usize,
         mode: Mode,
     ) -> Result<PoseOutput> {
-        self.forward_attention(src, tgt, iterations, mode, Variant::SERVED)
+        Ok(self
+            .forward_attention(src, tgt, iterations, mode, Variant::SERVED)?
+            .0)
     }
 
     /// [`Self::forward`] with the iterations started from `start` (the first pose reported)
@@ -397,7 +403,28 @@ impl RcpPoseNet {
             start: Some(start),
             ..Variant::SERVED
         };
-        self.forward_attention(src, tgt, iterations, mode, variant)
+        Ok(self
+            .forward_attention(src, tgt, iterations, mode, variant)?
+            .0)
+    }
+
+    /// [`Self::forward`] and [`Self::forward_from`] `start` in one pass: both runs share the
+    /// pyramids, the features and their matching, which a second call would compute again.
+    /// (own run, run from `start`).
+    pub fn forward_also_from(
+        &self,
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        iterations: usize,
+        mode: Mode,
+        start: &rcp_geom::RigidTransform,
+    ) -> Result<(PoseOutput, PoseOutput)> {
+        let variant = Variant {
+            also_from: Some(start),
+            ..Variant::SERVED
+        };
+        let (own, other) = self.forward_attention(src, tgt, iterations, mode, variant)?;
+        Ok((own, other.expect("a run from the second start")))
     }
 
     /// [`Self::forward`] with the Kabsch confidences of every iteration taken from
@@ -414,7 +441,9 @@ impl RcpPoseNet {
             confidences: Some(confidences),
             ..Variant::SERVED
         };
-        self.forward_attention(src, tgt, iterations, mode, variant)
+        Ok(self
+            .forward_attention(src, tgt, iterations, mode, variant)?
+            .0)
     }
 
     /// [`Self::forward`] as `variant` says (`fused_attention: false` is the reference the
@@ -426,11 +455,12 @@ impl RcpPoseNet {
         iterations: usize,
         mode: Mode,
         variant: Variant,
-    ) -> Result<PoseOutput> {
+    ) -> Result<(PoseOutput, Option<PoseOutput>)> {
         let Variant {
             fused_attention,
             confidences,
             start,
+            also_from,
         } = variant;
         if iterations > MAX_ITERATIONS {
             bail!("iterations: {iterations} requested, at most {MAX_ITERATIONS}");
@@ -465,14 +495,23 @@ impl RcpPoseNet {
                 weighted_kabsch_with_prior(&l.t4, &(&l.t4 + &flow_lr)?, &uniform, Some(&prior))?
             }
         };
+        let also_start = also_from
+            .map(|t| PoseTensors::from_rigid(t, dt))
+            .transpose()?;
+        let output = |track: Track| PoseOutput {
+            poses: track.poses,
+            auxiliary: track.auxiliary,
+            matched: matched.clone(),
+            initial_flow: initial_flow.clone(),
+            confidence_logits: track.confidence_logits,
+        };
         if iterations == 0 {
-            return Ok(PoseOutput {
-                poses: vec![initial],
+            let only = |pose: PoseTensors| Track {
+                poses: vec![pose],
                 auxiliary: Vec::new(),
-                matched,
-                initial_flow,
                 confidence_logits: Vec::new(),
-            });
+            };
+            return Ok((output(only(initial)), also_start.map(only).map(output)));
         }
         let given_weights = match confidences {
             Some(f) => {
@@ -532,13 +571,15 @@ impl RcpPoseNet {
                 } = other;
             }
         }
-        Ok(PoseOutput {
+        let also = also_start
+            .map(|start| self.iterate(&run, start, iterations))
+            .transpose()?;
+        let own = Track {
             poses,
             auxiliary,
-            matched,
-            initial_flow,
             confidence_logits,
-        })
+        };
+        Ok((output(own), also.map(output)))
     }
 
     /// The iterations from `start` (see the module documentation).
@@ -977,7 +1018,8 @@ mod tests {
                             ..Variant::SERVED
                         },
                     )
-                    .unwrap();
+                    .unwrap()
+                    .0;
                 let all = |o: &PoseOutput| -> Vec<f32> {
                     o.poses
                         .iter()
@@ -1039,7 +1081,7 @@ mod tests {
     }
 
     #[test]
-    fn iterations_from_a_given_start_begin_there_and_follow_the_same_steps() {
+    fn iterations_from_a_given_start_begin_there_and_follow_the_same_steps_alone_or_together() {
         let pair = generate_pose_pair(ShapeSplit::Validation, 5);
         let (net, _vm) = new_trainable(&PoseConfig::training_start(), 9, DType::F32).unwrap();
         let own = net.forward(&pair.src, &pair.tgt, 2, Mode::Eval).unwrap();
@@ -1065,5 +1107,22 @@ mod tests {
         // the iterations after it differ too
         let d = largest_difference(&track(&own.poses[1..]), &track(&moved.poses[1..]));
         assert!(d > 1e-3, "the iterations ignored the start ({d})");
+        // one pass for both: the same two tracks, at 0 iterations too
+        for iterations in [2, 0] {
+            let (a, b) = net
+                .forward_also_from(&pair.src, &pair.tgt, iterations, Mode::Eval, &other)
+                .unwrap();
+            let want_a = net
+                .forward(&pair.src, &pair.tgt, iterations, Mode::Eval)
+                .unwrap();
+            let want_b = net
+                .forward_from(&pair.src, &pair.tgt, iterations, Mode::Eval, &other)
+                .unwrap();
+            assert_eq!(a.poses.len(), iterations + 1);
+            assert_eq!(b.poses.len(), iterations + 1);
+            let d = largest_difference(&track(&a.poses), &track(&want_a.poses))
+                .max(largest_difference(&track(&b.poses), &track(&want_b.poses)));
+            assert!(d < 1e-5, "{iterations} iterations: max difference {d}");
+        }
     }
 }

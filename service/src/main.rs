@@ -119,7 +119,7 @@ struct Args {
     /// `true`: the registration network also iterates from the pose matched FPFH features give
     /// (rotation-invariant; the most RANSAC inliers within `--pose-rotation-range`, as
     /// `--pose-feature-search` draws them) and answers with the run of lower trimmed alignment
-    /// cost. About 0.4 s more per request on one thread (criterion `model/pose`). On the
+    /// cost. About 0.25 s more per request on one thread (criterion `model/pose`). On the
     /// reported 50 pairs the network alone goes from 19.3 to 6.0 deg (Error(R)); after
     /// `--pose-refine plane` the answers are as good as without it, so it serves `--pose-refine
     /// none`. `false` (default): the network's own start, as in the paper.
