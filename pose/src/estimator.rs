@@ -158,7 +158,7 @@ impl RcpPoseEstimator {
     /// split 9000000-9000099 (7 iterations, `SERVED=1 pose_feature_start`): the network alone
     /// from 20.81 and 16.61 deg to 7.59 and 8.20 (two halves of 50 pairs), for about 0.25 s more
     /// on one thread (criterion `model/pose`: 0.47 s against 0.22 s; both runs share one pass,
-    /// [`RcpPoseNet::forward_also_from`]); the served refinement's
+    /// [`RcpPoseNet::forward_or_from`]); the served refinement's
     /// answers stay as good as they were (0.49 to 0.49 and 0.51 to 0.52 deg). Pairs whose
     /// features give no hypothesis, or whose run from it fails, run from the network's start
     /// alone.
@@ -231,25 +231,9 @@ impl RcpPoseEstimator {
         };
         // both runs in one pass; the second only ever adds an answer: where the pass fails,
         // the own run alone stands (or fails as it would without the option)
-        let Ok((own, matched)) = self
-            .net
-            .forward_also_from(src, tgt, iterations, self.mode, &start)
-        else {
-            return own_only();
-        };
-        let index = rcp_geom::GridIndex::new(tgt);
-        // a pose that is not a rotation costs infinitely much; NaN costs keep the own run
-        let cost = |out: &crate::net::PoseOutput| -> f32 {
-            let last = out.poses.last().expect("at least the initial pose");
-            last.to_rigid().map_or(f32::INFINITY, |t| {
-                crate::net::trimmed_alignment_cost(&t.apply_all(src), &index)
-            })
-        };
-        Ok(if cost(&matched) < cost(&own) {
-            matched
-        } else {
-            own
-        })
+        self.net
+            .forward_or_from(src, tgt, iterations, self.mode, &start)
+            .or_else(|_| own_only())
     }
 
     /// [`Self::poses`] with every iteration's Kabsch confidences replaced by the true overlap

@@ -105,8 +105,8 @@ struct Variant<'a> {
     confidences: Option<ConfidenceOverride<'a>>,
     /// The iterations' start instead of the network's initial pose.
     start: Option<&'a rcp_geom::RigidTransform>,
-    /// A second run of the iterations from this start, on the same features
-    /// ([`RcpPoseNet::forward_also_from`]).
+    /// Also a run of the iterations from this start, on the same features; the cheaper run
+    /// is the answer ([`RcpPoseNet::forward_or_from`]).
     also_from: Option<&'a rcp_geom::RigidTransform>,
 }
 
@@ -382,9 +382,7 @@ impl RcpPoseNet {
         iterations: usize,
         mode: Mode,
     ) -> Result<PoseOutput> {
-        Ok(self
-            .forward_attention(src, tgt, iterations, mode, Variant::SERVED)?
-            .0)
+        self.forward_attention(src, tgt, iterations, mode, Variant::SERVED)
     }
 
     /// [`Self::forward`] with the iterations started from `start` (the first pose reported)
@@ -403,28 +401,25 @@ impl RcpPoseNet {
             start: Some(start),
             ..Variant::SERVED
         };
-        Ok(self
-            .forward_attention(src, tgt, iterations, mode, variant)?
-            .0)
+        self.forward_attention(src, tgt, iterations, mode, variant)
     }
 
-    /// [`Self::forward`] and [`Self::forward_from`] `start` in one pass: both runs share the
-    /// pyramids, the features and their matching, which a second call would compute again.
-    /// (own run, run from `start`).
-    pub fn forward_also_from(
+    /// Of [`Self::forward`] and [`Self::forward_from`] `start`, the run whose final pose has
+    /// the lower [`trimmed_alignment_cost`] (the own run on a tie), as the second start is
+    /// chosen. One pass: both runs share the pyramids, the features and their matching.
+    pub fn forward_or_from(
         &self,
         src: &[[f32; 3]],
         tgt: &[[f32; 3]],
         iterations: usize,
         mode: Mode,
         start: &rcp_geom::RigidTransform,
-    ) -> Result<(PoseOutput, PoseOutput)> {
+    ) -> Result<PoseOutput> {
         let variant = Variant {
             also_from: Some(start),
             ..Variant::SERVED
         };
-        let (own, other) = self.forward_attention(src, tgt, iterations, mode, variant)?;
-        Ok((own, other.expect("a run from the second start")))
+        self.forward_attention(src, tgt, iterations, mode, variant)
     }
 
     /// [`Self::forward`] with the Kabsch confidences of every iteration taken from
@@ -441,9 +436,7 @@ impl RcpPoseNet {
             confidences: Some(confidences),
             ..Variant::SERVED
         };
-        Ok(self
-            .forward_attention(src, tgt, iterations, mode, variant)?
-            .0)
+        self.forward_attention(src, tgt, iterations, mode, variant)
     }
 
     /// [`Self::forward`] as `variant` says (`fused_attention: false` is the reference the
@@ -455,7 +448,7 @@ impl RcpPoseNet {
         iterations: usize,
         mode: Mode,
         variant: Variant,
-    ) -> Result<(PoseOutput, Option<PoseOutput>)> {
+    ) -> Result<PoseOutput> {
         let Variant {
             fused_attention,
             confidences,
@@ -505,13 +498,32 @@ impl RcpPoseNet {
             initial_flow: initial_flow.clone(),
             confidence_logits: track.confidence_logits,
         };
+        // of two runs, the one whose final pose costs less (the first on a tie or a NaN cost; a
+        // final pose that is no rotation costs infinitely much)
+        let cheaper = |target_index: &GridIndex, first: Track, second: Track| -> Track {
+            let cost = |track: &Track| {
+                let last = track.poses.last().expect("at least the start");
+                last.to_rigid().map_or(f32::INFINITY, |t| {
+                    trimmed_alignment_cost(&t.apply_all(src), target_index)
+                })
+            };
+            if cost(&second) < cost(&first) {
+                second
+            } else {
+                first
+            }
+        };
         if iterations == 0 {
             let only = |pose: PoseTensors| Track {
                 poses: vec![pose],
                 auxiliary: Vec::new(),
                 confidence_logits: Vec::new(),
             };
-            return Ok((output(only(initial)), also_start.map(only).map(output)));
+            let own = only(initial);
+            return Ok(output(match also_start {
+                Some(other) => cheaper(&GridIndex::new(&tp.levels.p1), own, only(other)),
+                None => own,
+            }));
         }
         let given_weights = match confidences {
             Some(f) => {
@@ -543,43 +555,22 @@ impl RcpPoseNet {
             mode,
             fused_attention,
         };
-        let Track {
-            mut poses,
-            mut auxiliary,
-            mut confidence_logits,
-        } = self.iterate(&run, initial, iterations)?;
+        let mut track = self.iterate(&run, initial, iterations)?;
         if self.cfg.second_start && mode != Mode::Train && start.is_none() {
             // ICP's start: identity rotation, centroid onto centroid
             let shift = (tp.levels.t1.mean_keepdim(0)? - l.t1.mean_keepdim(0)?)?;
-            let start = PoseTensors {
+            let icp_start = PoseTensors {
                 rotation: Tensor::eye(3, dt, &Device::Cpu)?,
                 translation: shift,
             };
-            let other = self.iterate(&run, start, iterations)?;
-            let cost = |track: &[PoseTensors]| -> Result<f32> {
-                let last = track.last().expect("a pose").to_rigid()?;
-                Ok(trimmed_alignment_cost(
-                    &last.apply_all(src),
-                    &run.target_index,
-                ))
-            };
-            if cost(&other.poses)? < cost(&poses)? {
-                Track {
-                    poses,
-                    auxiliary,
-                    confidence_logits,
-                } = other;
-            }
+            let other = self.iterate(&run, icp_start, iterations)?;
+            track = cheaper(&run.target_index, track, other);
         }
-        let also = also_start
-            .map(|start| self.iterate(&run, start, iterations))
-            .transpose()?;
-        let own = Track {
-            poses,
-            auxiliary,
-            confidence_logits,
-        };
-        Ok((output(own), also.map(output)))
+        if let Some(other) = also_start {
+            let other = self.iterate(&run, other, iterations)?;
+            track = cheaper(&run.target_index, track, other);
+        }
+        Ok(output(track))
     }
 
     /// The iterations from `start` (see the module documentation).
@@ -1018,8 +1009,7 @@ mod tests {
                             ..Variant::SERVED
                         },
                     )
-                    .unwrap()
-                    .0;
+                    .unwrap();
                 let all = |o: &PoseOutput| -> Vec<f32> {
                     o.poses
                         .iter()
@@ -1107,22 +1097,35 @@ mod tests {
         // the iterations after it differ too
         let d = largest_difference(&track(&own.poses[1..]), &track(&moved.poses[1..]));
         assert!(d > 1e-3, "the iterations ignored the start ({d})");
-        // one pass for both: the same two tracks, at 0 iterations too
-        for iterations in [2, 0] {
-            let (a, b) = net
-                .forward_also_from(&pair.src, &pair.tgt, iterations, Mode::Eval, &other)
-                .unwrap();
-            let want_a = net
-                .forward(&pair.src, &pair.tgt, iterations, Mode::Eval)
-                .unwrap();
-            let want_b = net
-                .forward_from(&pair.src, &pair.tgt, iterations, Mode::Eval, &other)
-                .unwrap();
-            assert_eq!(a.poses.len(), iterations + 1);
-            assert_eq!(b.poses.len(), iterations + 1);
-            let d = largest_difference(&track(&a.poses), &track(&want_a.poses))
-                .max(largest_difference(&track(&b.poses), &track(&want_b.poses)));
-            assert!(d < 1e-5, "{iterations} iterations: max difference {d}");
+        // one pass for both: the track of the cheaper of the two calls, at 0 iterations too;
+        // from the true pose the given start's run is the cheaper one, so both branches count
+        let index = GridIndex::new(&pair.tgt);
+        let cost = |o: &PoseOutput| {
+            let last = o.poses.last().unwrap().to_rigid().unwrap();
+            trimmed_alignment_cost(&last.apply_all(&pair.src), &index)
+        };
+        let m = pair.transform.unwrap();
+        let truth = truth_tensors(&m, DType::F64).unwrap().to_rigid().unwrap();
+        for (start, from_wins) in [(other, None), (truth, Some(true))] {
+            for iterations in [2, 0] {
+                let both = net
+                    .forward_or_from(&pair.src, &pair.tgt, iterations, Mode::Eval, &start)
+                    .unwrap();
+                let own = net
+                    .forward(&pair.src, &pair.tgt, iterations, Mode::Eval)
+                    .unwrap();
+                let from = net
+                    .forward_from(&pair.src, &pair.tgt, iterations, Mode::Eval, &start)
+                    .unwrap();
+                let wins = cost(&from) < cost(&own);
+                if let Some(w) = from_wins {
+                    assert_eq!(wins, w, "{iterations} iterations from the truth");
+                }
+                let want = if wins { &from } else { &own };
+                assert_eq!(both.poses.len(), iterations + 1);
+                let d = largest_difference(&track(&both.poses), &track(&want.poses));
+                assert!(d < 1e-5, "{iterations} iterations: max difference {d}");
+            }
         }
     }
 }
