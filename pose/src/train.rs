@@ -140,11 +140,7 @@ impl TrainProtocol {
             self.start_keep.to_string(),
             self.keep_ramp_steps.to_string(),
         ];
-        PROTOCOL_KEYS
-            .iter()
-            .zip(v)
-            .map(|(k, v)| (k.to_string(), v))
-            .collect()
+        keyed(&PROTOCOL_KEYS, v)
     }
 
     /// From checkpoint metadata; keys that are absent keep the full protocol's value.
@@ -162,11 +158,21 @@ impl TrainProtocol {
             start_keep: get(md, PROTOCOL_KEYS[5], keep)?,
             keep_ramp_steps: get(md, PROTOCOL_KEYS[6], d.keep_ramp_steps)?,
         };
-        p.check().map_err(|e| PoseError::Metadata {
-            key: "protocol.*".into(),
-            problem: e.to_string(),
-        })?;
+        p.check().map_err(|e| stored_wrong("protocol.*", e))?;
         Ok(p)
+    }
+}
+
+/// Metadata pairs of `keys` with `values`, in order.
+fn keyed<const N: usize>(keys: &[&str; N], values: [String; N]) -> Vec<(String, String)> {
+    keys.iter().map(|k| k.to_string()).zip(values).collect()
+}
+
+/// A metadata error for values under `key` that fail their check.
+fn stored_wrong(key: &str, e: PoseError) -> PoseError {
+    PoseError::Metadata {
+        key: key.into(),
+        problem: e.to_string(),
     }
 }
 
@@ -176,6 +182,110 @@ fn linear_ramp(start: f64, end: f64, step: u64, steps: u64) -> f64 {
         return end;
     }
     start + (end - start) * (step as f64 / steps as f64)
+}
+
+/// Training pairs whose iterations start near the true pose instead of at the network's own
+/// initial pose: `share` of the pairs, each started from the truth turned by an angle drawn
+/// uniformly up to `max_angle_deg` about a random axis through the moved source centroid, and
+/// shifted by a vector drawn uniformly in the ball of radius `max_shift`. From the truth, 7
+/// iterations of the session-7 weights end 3.2° away (the residual head and the soft
+/// closest-point steps drift under partial overlap); these pairs train the steps to reach and
+/// hold it from where a matched-feature start leaves them. Stored in the checkpoint's metadata
+/// (keys `near_start.*`; absent = share 0, every run before session 19).
+#[derive(Clone, Debug, PartialEq)]
+pub struct NearStart {
+    pub share: f64,
+    pub max_angle_deg: f64,
+    pub max_shift: f64,
+}
+
+impl Default for NearStart {
+    /// No near starts: every pair from the network's own initial pose.
+    fn default() -> Self {
+        Self {
+            share: 0.0,
+            max_angle_deg: 15.0,
+            max_shift: 0.1,
+        }
+    }
+}
+
+const NEAR_START_KEYS: [&str; 3] = [
+    "near_start.share",
+    "near_start.max_angle_deg",
+    "near_start.max_shift",
+];
+
+impl NearStart {
+    /// Checks the ranges: share in [0, 1], angle in [0, 90] degrees, shift in [0, 1].
+    pub fn check(&self) -> Result<(), PoseError> {
+        let ok = (0.0..=1.0).contains(&self.share)
+            && (0.0..=90.0).contains(&self.max_angle_deg)
+            && (0.0..=1.0).contains(&self.max_shift);
+        if ok {
+            Ok(())
+        } else {
+            Err(PoseError::Input(format!(
+                "near starts: share {} must be in [0, 1], angle {} deg in [0, 90], shift {} in [0, 1]",
+                self.share, self.max_angle_deg, self.max_shift
+            )))
+        }
+    }
+
+    pub fn to_metadata(&self) -> Vec<(String, String)> {
+        let v = [self.share, self.max_angle_deg, self.max_shift].map(|x| x.to_string());
+        keyed(&NEAR_START_KEYS, v)
+    }
+
+    /// From checkpoint metadata; absent keys keep the default (no near starts).
+    pub fn from_metadata(md: &HashMap<String, String>) -> Result<Self, PoseError> {
+        use crate::weights::parse as get;
+        let d = Self::default();
+        let n = Self {
+            share: get(md, NEAR_START_KEYS[0], d.share)?,
+            max_angle_deg: get(md, NEAR_START_KEYS[1], d.max_angle_deg)?,
+            max_shift: get(md, NEAR_START_KEYS[2], d.max_shift)?,
+        };
+        n.check().map_err(|e| stored_wrong("near_start.*", e))?;
+        Ok(n)
+    }
+
+    /// The start of training pair number `index` of the run seeded with `seed`, whose true
+    /// pose is `truth` and source `src`; `None` = the network's own initial pose. Deterministic,
+    /// so a resumed run starts each pair where it would have.
+    pub fn start_for(
+        &self,
+        seed: u64,
+        index: u64,
+        truth: &RigidTransform,
+        src: &[[f32; 3]],
+    ) -> Option<RigidTransform> {
+        use rand::{Rng, SeedableRng};
+        use rcp_geom::nalgebra::{Unit, UnitQuaternion, Vector3};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+            seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ index ^ 0x6e65_6172,
+        );
+        if src.is_empty() || rng.random::<f64>() >= self.share {
+            return None;
+        }
+        let in_ball = |rng: &mut rand_chacha::ChaCha8Rng| loop {
+            let v = Vector3::from_fn(|_, _| rng.random_range(-1.0..=1.0f64));
+            if (1e-6..=1.0).contains(&v.norm()) {
+                break v;
+            }
+        };
+        let axis = Unit::new_normalize(in_ball(&mut rng));
+        let angle = rng.random::<f64>() * self.max_angle_deg.to_radians();
+        let shift = in_ball(&mut rng) * self.max_shift;
+        let n = src.len() as f64;
+        let c = src.iter().fold(Vector3::zeros(), |a, p| {
+            a + Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+        }) / n;
+        let moved = truth.rotation * c + truth.translation;
+        let q = UnitQuaternion::from_axis_angle(&axis, angle);
+        let turn = RigidTransform::new(q, moved - q * moved + shift);
+        Some(turn.compose(truth))
+    }
 }
 
 /// Exponential moving average of every network variable (batch-norm running estimates
@@ -270,6 +380,8 @@ pub struct Trainer {
     /// Pairs whose gradients one optimiser step averages (gradient accumulation; stored in
     /// the checkpoint). 1 = one pair per step, as every run before session 5.
     pub pairs_per_step: usize,
+    /// Which pairs start near the truth ([`NearStart`]; stored in the checkpoint).
+    pub near_start: NearStart,
 }
 
 /// Metadata key of [`Trainer::matching_weight`] in checkpoints.
@@ -341,6 +453,7 @@ impl Trainer {
             protocol: TrainProtocol::default(),
             ema: None,
             pairs_per_step: 1,
+            near_start: NearStart::default(),
         })
     }
 
@@ -380,6 +493,13 @@ impl Trainer {
             )));
         }
         self.pairs_per_step = n;
+        Ok(())
+    }
+
+    /// Sets which pairs start near the truth ([`NearStart::check`]).
+    pub fn set_near_start(&mut self, near: NearStart) -> Result<(), PoseError> {
+        near.check()?;
+        self.near_start = near;
         Ok(())
     }
 
@@ -433,7 +553,13 @@ impl Trainer {
                 })?;
             opt.load_moments(&w.others, MOMENT_PREFIX, step)?;
         }
-        let ema = match w.metadata.get(EMA_DECAY_KEY) {
+        // exported weights of an EMA run name its decay but hold no average: a weights-only
+        // file starts without one (`enable_ema` starts a fresh one at its weights)
+        let decay = match w.others.is_empty() {
+            true => None,
+            false => w.metadata.get(EMA_DECAY_KEY),
+        };
+        let ema = match decay {
             None => None,
             Some(v) => {
                 let decay: f64 = v.parse().map_err(|_| PoseError::Metadata {
@@ -478,6 +604,7 @@ impl Trainer {
         let matching_weight = loss_weight(MATCHING_WEIGHT_KEY)?;
         let overlap_weight = loss_weight(OVERLAP_WEIGHT_KEY)?;
         let protocol = TrainProtocol::from_metadata(&w.metadata)?;
+        let near_start = NearStart::from_metadata(&w.metadata)?;
         let mut tr = Self {
             net,
             varmap,
@@ -487,6 +614,7 @@ impl Trainer {
             protocol,
             ema,
             pairs_per_step: 1,
+            near_start,
         };
         tr.set_pairs_per_step(pairs_per_step)
             .map_err(|e| PoseError::Metadata {
@@ -530,6 +658,7 @@ impl Trainer {
         md.insert(MATCHING_WEIGHT_KEY.into(), self.matching_weight.to_string());
         md.insert(OVERLAP_WEIGHT_KEY.into(), self.overlap_weight.to_string());
         md.extend(self.protocol.to_metadata());
+        md.extend(self.near_start.to_metadata());
         save_tensors(t, self.net.config(), path, &md)
     }
 
@@ -576,6 +705,28 @@ impl Trainer {
         lr: f64,
         clip: Option<f64>,
     ) -> Result<StepOutcome, PoseError> {
+        let own = vec![None; pairs.len()];
+        self.step_from(pairs, &own, iterations, lr, clip)
+    }
+
+    /// [`Self::step_many`] with pair k's iterations started from `starts[k]` where it is
+    /// given ([`RcpPoseNet::forward_from`]; e.g. [`NearStart::start_for`]), else from the
+    /// network's own initial pose. The loss still sums every prediction, the start included.
+    pub fn step_from(
+        &mut self,
+        pairs: &[PosePair],
+        starts: &[Option<RigidTransform>],
+        iterations: usize,
+        lr: f64,
+        clip: Option<f64>,
+    ) -> Result<StepOutcome, PoseError> {
+        if starts.len() != pairs.len() {
+            return Err(PoseError::Input(format!(
+                "{} starts for {} pairs",
+                starts.len(),
+                pairs.len()
+            )));
+        }
         if pairs.is_empty() || pairs.len() > MAX_PAIRS_PER_STEP {
             return Err(PoseError::Input(format!(
                 "{} pairs in one step: must be 1..={MAX_PAIRS_PER_STEP}",
@@ -594,8 +745,8 @@ impl Trainer {
             identity: 0.0,
             block_grad_norms: Vec::new(),
         };
-        for pair in pairs {
-            let (total, o) = self.pair_loss(pair, iterations)?;
+        for (pair, start) in pairs.iter().zip(starts) {
+            let (total, o) = self.pair_loss(pair, start.as_ref(), iterations)?;
             let grads = if pairs.len() == 1 {
                 total.backward()?
             } else {
@@ -621,14 +772,20 @@ impl Trainer {
     fn pair_loss(
         &self,
         pair: &PosePair,
+        start: Option<&RigidTransform>,
         iterations: usize,
     ) -> Result<(Tensor, StepOutcome), PoseError> {
         let m = pair
             .transform
             .ok_or_else(|| PoseError::Input("training pair without transform".into()))?;
-        let out = self
-            .net
-            .forward(&pair.src, &pair.tgt, iterations, Mode::Train)?;
+        let out = match start {
+            None => self
+                .net
+                .forward(&pair.src, &pair.tgt, iterations, Mode::Train)?,
+            Some(s) => self
+                .net
+                .forward_from(&pair.src, &pair.tgt, iterations, Mode::Train, s)?,
+        };
         let src = self.net.points(&pair.src)?;
         let truth = truth_tensors(&m, DType::F32)?;
         let losses = pose_losses(&src, &out, &truth)?;
@@ -753,6 +910,25 @@ pub fn training_pairs_for_step(
         .collect()
 }
 
+/// The starts of the pairs of optimiser step `step` ([`training_pairs_for_step`]) under
+/// `near`: pair number `step * per_step + k` is drawn by [`NearStart::start_for`].
+pub fn training_starts_for_step(
+    seed: u64,
+    step: u64,
+    pairs: &[PosePair],
+    near: &NearStart,
+) -> Result<Vec<Option<RigidTransform>>, PoseError> {
+    let first = step.wrapping_mul(pairs.len() as u64);
+    pairs
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let truth = transform_of(p)?;
+            Ok(near.start_for(seed, first.wrapping_add(k as u64), &truth, &p.src))
+        })
+        .collect()
+}
+
 fn pair_drawn(seed: u64, index: u64, pose: &rcp_sim::PoseConfig) -> PosePair {
     let cfg = SimConfig {
         pose: pose.clone(),
@@ -796,6 +972,32 @@ pub fn validate_with(
     pose: &rcp_sim::PoseConfig,
     mode: Mode,
 ) -> Result<(Summary, Summary, Vec<PairErrors>), PoseError> {
+    validate_started(net, iterations, count, seed, pose, mode, false)
+}
+
+/// [`validate_with`] with the iterations started at each pair's true pose: how far the steps
+/// walk away from the answer (0 everywhere for a network that holds it).
+pub fn validate_from_truth(
+    net: &RcpPoseNet,
+    iterations: usize,
+    count: usize,
+    seed: u64,
+    pose: &rcp_sim::PoseConfig,
+    mode: Mode,
+) -> Result<Summary, PoseError> {
+    let (last, _, _) = validate_started(net, iterations, count, seed, pose, mode, true)?;
+    Ok(last)
+}
+
+fn validate_started(
+    net: &RcpPoseNet,
+    iterations: usize,
+    count: usize,
+    seed: u64,
+    pose: &rcp_sim::PoseConfig,
+    mode: Mode,
+    from_truth: bool,
+) -> Result<(Summary, Summary, Vec<PairErrors>), PoseError> {
     let cfg = SimConfig {
         pose: pose.clone(),
         ..SimConfig::default()
@@ -805,7 +1007,11 @@ pub fn validate_with(
     for i in 0..count as u64 {
         let pair = generate_pose_detail(ShapeSplit::Validation, seed + i, &cfg).pair;
         let truth = transform_of(&pair)?;
-        let out = net.forward(&pair.src, &pair.tgt, iterations, mode)?;
+        let out = if from_truth {
+            net.forward_from(&pair.src, &pair.tgt, iterations, mode, &truth)?
+        } else {
+            net.forward(&pair.src, &pair.tgt, iterations, mode)?
+        };
         let pred = out.poses.last().expect("a pose").to_rigid()?;
         errs.push(pair_errors(&pred, &truth));
         initial.push(pair_errors(&out.poses[0].to_rigid()?, &truth));
@@ -1192,6 +1398,121 @@ mod tests {
     }
 
     #[test]
+    fn near_starts_take_their_share_stay_within_reach_and_repeat() {
+        let pair = generate_pose_pair(ShapeSplit::Train, 21);
+        let truth = transform_of(&pair).unwrap();
+        let near = NearStart {
+            share: 0.5,
+            max_angle_deg: 10.0,
+            max_shift: 0.05,
+        };
+        let n = pair.src.len() as f64;
+        let c = pair
+            .src
+            .iter()
+            .fold(rcp_geom::nalgebra::Vector3::zeros(), |a, p| {
+                a + rcp_geom::nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+            })
+            / n;
+        let (mut taken, mut largest_angle, mut largest_shift) = (0, 0.0f64, 0.0f64);
+        for index in 0..400 {
+            let Some(s) = near.start_for(3, index, &truth, &pair.src) else {
+                continue;
+            };
+            taken += 1;
+            assert_eq!(near.start_for(3, index, &truth, &pair.src), Some(s));
+            let angle = (s.rotation * truth.rotation.inverse()).angle().to_degrees();
+            // the turn is about the moved centroid, so only the shift moves it
+            let shift = ((s.rotation * c + s.translation)
+                - (truth.rotation * c + truth.translation))
+                .norm();
+            assert!(
+                angle <= 10.0 + 1e-9 && shift <= 0.05 + 1e-9,
+                "{angle} {shift}"
+            );
+            largest_angle = largest_angle.max(angle);
+            largest_shift = largest_shift.max(shift);
+        }
+        assert!((160..=240).contains(&taken), "{taken} of 400 near starts");
+        assert!(largest_angle > 8.0 && largest_shift > 0.04);
+        // another seed starts other pairs
+        let other: Vec<bool> = (0..64)
+            .map(|i| near.start_for(4, i, &truth, &pair.src).is_some())
+            .collect();
+        let this: Vec<bool> = (0..64)
+            .map(|i| near.start_for(3, i, &truth, &pair.src).is_some())
+            .collect();
+        assert_ne!(other, this);
+        let never = NearStart::default();
+        assert!((0..64).all(|i| never.start_for(3, i, &truth, &pair.src).is_none()));
+        let always = NearStart {
+            share: 1.0,
+            ..near.clone()
+        };
+        assert!((0..64).all(|i| always.start_for(3, i, &truth, &pair.src).is_some()));
+        for bad in [
+            NearStart {
+                share: 1.5,
+                ..near.clone()
+            },
+            NearStart {
+                max_angle_deg: f64::NAN,
+                ..near.clone()
+            },
+            NearStart {
+                max_shift: -0.1,
+                ..near.clone()
+            },
+        ] {
+            assert!(bad.check().is_err(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn a_step_from_the_truth_starts_there_and_the_near_starts_are_kept_in_the_checkpoint() {
+        let pair = tiny_pair();
+        let truth = transform_of(&pair).unwrap();
+        let mut tr = start_trainer();
+        let own = tr.step(&pair, 1, 0.0, None).unwrap();
+        let held = tr
+            .step_from(std::slice::from_ref(&pair), &[Some(truth)], 1, 0.0, None)
+            .unwrap();
+        // the first prediction is the given start: the true pose, so its loss is ~0
+        assert!(own.initial > 0.05, "own start {}", own.initial);
+        assert!(held.initial < 1e-4, "true start {}", held.initial);
+        assert!(held.grad_norm > 0.0 && held.last.is_finite());
+        assert!(
+            tr.step_from(std::slice::from_ref(&pair), &[], 1, 0.0, None)
+                .is_err()
+        );
+        let near = NearStart {
+            share: 0.25,
+            max_angle_deg: 12.0,
+            max_shift: 0.08,
+        };
+        assert!(
+            tr.set_near_start(NearStart {
+                share: -1.0,
+                ..near.clone()
+            })
+            .is_err()
+        );
+        tr.set_near_start(near.clone()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ck.safetensors");
+        tr.save_checkpoint(&path, &HashMap::new()).unwrap();
+        let back = Trainer::resume(&path, AdamWConfig::default()).unwrap();
+        assert_eq!(back.near_start, near);
+        // a step's starts follow the pair numbers of `training_pairs_for_step`
+        let pairs = [pair.clone(), generate_pose_pair(ShapeSplit::Train, 12)];
+        let starts = training_starts_for_step(5, 3, &pairs, &near).unwrap();
+        for (k, (p, s)) in pairs.iter().zip(&starts).enumerate() {
+            let t = transform_of(p).unwrap();
+            assert_eq!(*s, near.start_for(5, 6 + k as u64, &t, &p.src));
+        }
+    }
+
+    #[test]
     fn accumulated_steps_average_the_pairs_gradients() {
         let p = tiny_pair();
         let mut q = generate_pose_pair(ShapeSplit::Train, 12);
@@ -1351,6 +1672,13 @@ mod tests {
             .unwrap();
         assert_eq!(exported, averaged);
         assert_eq!(file.metadata["weights"], "ema");
+        // a run started from the exported average begins at step 0 with those weights and no
+        // average of its own (`--init-from` a shipped weights file)
+        let started = Trainer::resume(&w, AdamWConfig::default()).unwrap();
+        assert_eq!(started.step_count(), 0);
+        assert!(started.ema.is_none());
+        let weights: HashMap<String, Vec<f32>> = trainable_values(&started).into_iter().collect();
+        assert_eq!(weights[&name], averaged);
         // a checkpoint without an average (every run before session 5) loads unchanged, and an
         // average started on it begins at its weights
         let plain = start_trainer();
@@ -1366,14 +1694,10 @@ mod tests {
             let x: Vec<f32> = e.get(&n).unwrap().flatten_all().unwrap().to_vec1().unwrap();
             assert_eq!(x, v, "{n}");
         }
-        // an average that lacks a tensor is an error that names it
-        let t = varmap_tensors(&plain.varmap);
-        let md = HashMap::from([
-            (EMA_DECAY_KEY.to_string(), "0.9".to_string()),
-            ("step".to_string(), "0".to_string()),
-        ]);
+        // a checkpoint whose average lacks a tensor is an error that names it
+        let md = HashMap::from([(EMA_DECAY_KEY.to_string(), "0.9".to_string())]);
         let broken = dir.path().join("broken.safetensors");
-        save_tensors(t, plain.net.config(), &broken, &md).unwrap();
+        plain.save_checkpoint(&broken, &md).unwrap();
         let err = Trainer::resume(&broken, AdamWConfig::default())
             .err()
             .expect("missing EMA tensors");

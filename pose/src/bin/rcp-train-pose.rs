@@ -7,7 +7,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rcp_model::Mode;
 use rcp_pose::PoseConfig;
 use rcp_pose::optim::AdamWConfig;
-use rcp_pose::train::{TrainProtocol, Trainer, training_pairs_for_step, validate_with};
+use rcp_pose::train::{
+    NearStart, TrainProtocol, Trainer, training_pairs_for_step, training_starts_for_step,
+    validate_from_truth, validate_with,
+};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::PathBuf;
@@ -141,6 +144,21 @@ struct Args {
     /// in the checkpoint.
     #[arg(long)]
     keep_ramp_steps: Option<u64>,
+    /// New runs and --init-from: share of the training pairs whose iterations start near the
+    /// true pose (turned by up to --near-start-angle-deg about a random axis through the moved
+    /// source centroid, shifted by up to --near-start-shift) instead of at the network's own
+    /// initial pose [default: 0]. Validation then also runs from the truth. Stored in the
+    /// checkpoint.
+    #[arg(long)]
+    near_start_share: Option<f64>,
+    /// New runs and --init-from: largest turn of a near start, degrees [default: 15]. Stored in
+    /// the checkpoint.
+    #[arg(long)]
+    near_start_angle_deg: Option<f64>,
+    /// New runs and --init-from: largest shift of a near start, in the clouds' units
+    /// [default: 0.1]. Stored in the checkpoint.
+    #[arg(long)]
+    near_start_shift: Option<f64>,
     /// Validation (curve.csv) with each cloud's own batch-norm statistics (what batch-1
     /// training sees) even where the run's configuration says running estimates (released
     /// start; the training start validates with the cloud's own statistics anyway)
@@ -191,16 +209,20 @@ fn main() -> Result<()> {
         || args.noise_sigma.is_some()
         || args.start_keep.is_some()
         || args.keep_ramp_steps.is_some();
+    let near_flags = args.near_start_share.is_some()
+        || args.near_start_angle_deg.is_some()
+        || args.near_start_shift.is_some();
     if args.resume
         && (args.matching_weight.is_some()
             || args.overlap_weight.is_some()
             || args.point_to_plane
             || args.distance_kernel.is_some()
             || args.released_start
+            || near_flags
             || protocol_flags)
     {
         bail!(
-            "--matching-weight, --overlap-weight, --point-to-plane, --distance-kernel, --released-start and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
+            "--matching-weight, --overlap-weight, --point-to-plane, --distance-kernel, --released-start, the near-start flags (--near-start-share, --near-start-angle-deg, --near-start-shift) and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
         );
     }
     if args.init_from.is_some() && protocol_flags {
@@ -318,6 +340,14 @@ fn main() -> Result<()> {
     if let Some(decay) = args.ema_decay {
         tr.enable_ema(decay)?;
     }
+    if near_flags {
+        let d = NearStart::default();
+        tr.set_near_start(NearStart {
+            share: args.near_start_share.unwrap_or(d.share),
+            max_angle_deg: args.near_start_angle_deg.unwrap_or(d.max_angle_deg),
+            max_shift: args.near_start_shift.unwrap_or(d.max_shift),
+        })?;
+    }
     let file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -343,12 +373,13 @@ fn main() -> Result<()> {
     let mut log = Log { file, bar };
     let start = tr.step_count();
     log.line(&format!(
-        "start step {start} args {args:?} seed {seed} matching_weight {} overlap_weight {} pairs_per_step {} ema_decay {:?} protocol {:?} gated_matching {} point_to_plane {} distance_kernel {} threads rayon={:?} candle={:?}",
+        "start step {start} args {args:?} seed {seed} matching_weight {} overlap_weight {} pairs_per_step {} ema_decay {:?} protocol {:?} near_start {:?} gated_matching {} point_to_plane {} distance_kernel {} threads rayon={:?} candle={:?}",
         tr.matching_weight,
         tr.overlap_weight,
         tr.pairs_per_step,
         tr.ema.as_ref().map(|e| e.decay()),
         tr.protocol,
+        tr.near_start,
         tr.net.config().blocks.gated_matching,
         tr.net.config().point_to_plane,
         tr.net.config().distance_kernel,
@@ -410,8 +441,9 @@ fn main() -> Result<()> {
         let step = tr.step_count();
         let lr = args.lr * 0.5f64.powi((step / args.lr_halve_every.max(1)) as i32);
         let pairs = training_pairs_for_step(seed, step, tr.pairs_per_step, &tr.protocol);
+        let starts = training_starts_for_step(seed, step, &pairs, &tr.near_start)?;
         let ts = Instant::now();
-        match tr.step_many(&pairs, args.iterations, lr, Some(args.clip)) {
+        match tr.step_from(&pairs, &starts, args.iterations, lr, Some(args.clip)) {
             Ok(o) => {
                 sum_loss += o.loss;
                 sum_last += o.last;
@@ -498,6 +530,15 @@ fn main() -> Result<()> {
                     .collect::<Vec<_>>()
                     .join(", ")
             ));
+            if tr.near_start.share > 0.0 {
+                let held = tr.with_ema_weights(|net| {
+                    validate_from_truth(net, val_iterations, args.val_count, 0, &full, val_mode)
+                })?;
+                log.line(&format!(
+                    "  step {s}: val from the true pose: Error(R) {:.3} deg (median {:.3}), Error(t) {:.4} (median {:.4})",
+                    held.error_r_deg, held.median_error_r_deg, held.error_t, held.median_error_t
+                ));
+            }
             if tr.ema.is_some() {
                 let (raw, _, _) =
                     validate_with(&tr.net, val_iterations, args.val_count, 0, &full, val_mode)?;
