@@ -3,7 +3,8 @@
 //! (`rcp_pose::estimator::feature_hypotheses`, rotation range 55) alone; the network's
 //! iterations from that hypothesis; and from the true pose (its floor), with that run's last
 //! auxiliary pose (before the residual head). ITERS (7) iterations; HEAD overrides the
-//! residual head's scale (0.1 trained, 0 = unused).
+//! residual head's scale (0.1 trained, 0 = unused). WEIGHTS names another weights file than
+//! the shipped `weights/rcp-pose.safetensors` (e.g. a training snapshot).
 //!
 //! With `SERVED=1` instead: would those iterations make a better start for the served
 //! refinement? Per pair, the served refinement (`refine_with_plane_icp_searched_from`,
@@ -37,8 +38,9 @@ fn main() -> anyhow::Result<()> {
         .map(|v| v.parse())
         .transpose()?
         .unwrap_or(7);
-    let mut est =
-        RcpPoseEstimator::from_safetensors(std::path::Path::new("weights/rcp-pose.safetensors"))?;
+    let weights =
+        std::env::var("WEIGHTS").unwrap_or_else(|_| "weights/rcp-pose.safetensors".into());
+    let mut est = RcpPoseEstimator::from_safetensors(std::path::Path::new(&weights))?;
     if std::env::var("SERVED").is_ok_and(|v| v == "1") {
         return served_starts(&est, count, seed);
     }

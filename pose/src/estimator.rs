@@ -91,6 +91,14 @@ impl RcpPoseEstimator {
         self.net.set_point_to_plane(on);
     }
 
+    /// Overrides the weights' [`PoseConfig::internal_divisor`]: the network works on 1/2 (2)
+    /// or 1/4 (4) of the input points ([`RcpPoseNet::set_internal_divisor`]).
+    pub fn set_internal_divisor(&mut self, divisor: usize) -> Result<(), PoseError> {
+        self.net
+            .set_internal_divisor(divisor)
+            .map_err(|e| PoseError::Input(e.to_string()))
+    }
+
     /// Overrides the weights' [`PoseConfig::second_start`].
     pub fn set_second_start(&mut self, on: bool) {
         self.net.set_second_start(on);
@@ -2033,5 +2041,56 @@ mod tests {
         est.set_residual_scale(0.0).unwrap();
         let d = apart(&est);
         assert!(d < 1e-4, "the head still moved the pose ({d})");
+    }
+
+    /// The same weights at 1/2 of the input points: from the true pose, the shipped network's 7
+    /// iterations end nearer it than at the trained 1/4 (selection pairs 9000000-9000009: 2.52
+    /// against 2.02 deg on average, session 19). Back at 1/4 the poses are the trained level's
+    /// again, bit for bit; other divisors are refused.
+    #[test]
+    fn at_half_the_points_the_iterations_end_nearer_the_truth() {
+        let mut est = shipped();
+        for bad in [0, 1, 3, 8] {
+            let e = est.set_internal_divisor(bad).unwrap_err().to_string();
+            assert!(e.contains(&format!("internal divisor {bad}")), "{e}");
+        }
+        let pairs: Vec<_> = (9_000_000..9_000_010)
+            .map(|s| generate_pose_pair(ShapeSplit::Validation, s))
+            .collect();
+        let from_truth = |est: &RcpPoseEstimator| -> Vec<RigidTransform> {
+            pairs
+                .iter()
+                .map(|p| {
+                    let truth = crate::train::transform_of(p).unwrap();
+                    let out = est
+                        .net()
+                        .forward_from(&p.src, &p.tgt, 7, est.mode(), &truth)
+                        .unwrap();
+                    out.poses.last().unwrap().to_rigid().unwrap()
+                })
+                .collect()
+        };
+        let mean_error = |poses: &[RigidTransform]| -> f64 {
+            let sum: f64 = poses
+                .iter()
+                .zip(&pairs)
+                .map(|(t, p)| {
+                    crate::metrics::pair_errors(t, &crate::train::transform_of(p).unwrap())
+                        .error_r_deg
+                })
+                .sum();
+            sum / poses.len() as f64
+        };
+        let quarter = from_truth(&est);
+        est.set_internal_divisor(2).unwrap();
+        assert_eq!(est.net().config().internal_divisor, 2);
+        let half = from_truth(&est);
+        let (q, h) = (mean_error(&quarter), mean_error(&half));
+        assert!(
+            h < 0.9 * q,
+            "from the truth: {h} deg at 1/2, {q} deg at 1/4"
+        );
+        est.set_internal_divisor(4).unwrap();
+        assert_eq!(from_truth(&est), quarter);
     }
 }

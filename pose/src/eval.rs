@@ -97,6 +97,8 @@ pub struct EvalReport {
     /// the weight-free options the model ran with (the weights' metadata or the overrides)
     pub point_to_plane: bool,
     pub distance_kernel: f32,
+    /// the network's internal level: 1/this of the input points (`--internal-divisor`)
+    pub internal_divisor: usize,
     pub second_start: bool,
     /// the network also iterated from matched FPFH features and kept the cheaper run
     /// (`--feature-start`)
@@ -305,6 +307,7 @@ pub fn evaluate_with(
         oracle_confidence: opts.oracle_confidence,
         point_to_plane: est.net().config().point_to_plane,
         distance_kernel: est.net().config().distance_kernel,
+        internal_divisor: est.net().config().internal_divisor,
         second_start: est.net().config().second_start,
         // the true-overlap diagnostic runs from the network's own start only
         feature_start: est.feature_start() && !opts.oracle_confidence,
@@ -361,10 +364,11 @@ pub fn format_table(r: &EvalReport) -> String {
         )
     };
     let mut out = format!(
-        "{} pairs, model {} with {} iterations{}; auxiliary pose {}, distance kernel {}, {}{}\n\n",
+        "{} pairs, model {} with {} iterations on 1/{} of the points{}; auxiliary pose {}, distance kernel {}, {}{}\n\n",
         r.model.pairs,
         r.weights,
         r.iterations,
+        r.internal_divisor,
         if r.oracle_confidence {
             " (diagnostic: Kabsch confidences = the true overlap)"
         } else {
@@ -522,6 +526,10 @@ pub struct EvalPoseArgs {
     /// what the weights' metadata says
     #[arg(long)]
     pub point_to_plane: Option<bool>,
+    /// The network works on 1/N of the input points (2 or 4) instead of what the weights'
+    /// metadata says, as `rcpd --pose-internal-divisor`
+    #[arg(long, value_name = "N")]
+    pub internal_divisor: Option<usize>,
     /// The network also iterates from the pose matched FPFH features give and keeps the
     /// better-aligned run, as `rcpd --pose-feature-start` (default false). Not with
     /// `--oracle-confidence`, which runs from the network's start
@@ -595,6 +603,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     if let Some(on) = args.point_to_plane {
         est.set_point_to_plane(on);
+    }
+    if let Some(d) = args.internal_divisor {
+        est.set_internal_divisor(d)?;
     }
     if let Some(on) = args.second_start {
         est.set_second_start(on);
@@ -819,6 +830,11 @@ mod tests {
         // the options the model ran with are in the report and the title
         assert!(!r.point_to_plane && r.distance_kernel == 0.0 && !r.second_start);
         assert!(format_table(&r).contains("auxiliary pose point-to-point, distance kernel off"));
+        assert_eq!(r.internal_divisor, est.net().config().internal_divisor);
+        assert!(format_table(&r).contains(&format!(
+            "iterations on 1/{} of the points",
+            r.internal_divisor
+        )));
         for (p, (_, pair)) in ro.pairs.iter().zip(&back) {
             let truth = transform_of(pair).unwrap();
             let want = est

@@ -368,6 +368,17 @@ impl RcpPoseNet {
         Ok(())
     }
 
+    /// Sets [`PoseConfig::internal_divisor`] (2 or 4). No weight shape depends on it, so the
+    /// same weights run at 1/4 of the input points (as the shipped ones were trained) or at 1/2,
+    /// where their steps end nearer the truth (session 19, pose/README).
+    pub fn set_internal_divisor(&mut self, divisor: usize) -> Result<()> {
+        if !matches!(divisor, 2 | 4) {
+            bail!("internal divisor {divisor}: supported values are 2 and 4");
+        }
+        self.cfg.internal_divisor = divisor;
+        Ok(())
+    }
+
     /// Sets [`PoseConfig::second_start`] (inference only, no weights).
     pub fn set_second_start(&mut self, on: bool) {
         self.cfg.second_start = on;

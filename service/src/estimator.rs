@@ -185,6 +185,10 @@ pub struct EstimatorOptions {
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
+    /// The registration network works on 1/N of the input points (2 or 4; `None` = what the
+    /// weights' metadata says, 4 for the shipped ones;
+    /// `rcp_pose::RcpPoseEstimator::set_internal_divisor`).
+    pub pose_internal_divisor: Option<usize>,
     pub icp: crate::icp::IcpSettings,
 }
 
@@ -206,6 +210,7 @@ impl Default for EstimatorOptions {
             pose_feature_search: rcp_pose::estimator::SearchOptions::SERVED.feature_search,
             pose_feature_start: false,
             pose_second_start: None,
+            pose_internal_divisor: None,
             icp: crate::icp::IcpSettings::default(),
         }
     }

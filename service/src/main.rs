@@ -132,6 +132,13 @@ struct Args {
     /// (`second_start`).
     #[arg(long)]
     pose_second_start: Option<bool>,
+    /// The registration network works on 1/N of the input points: 4 (what the shipped weights
+    /// were trained at, the default they name) or 2, where the same weights' iterations end
+    /// nearer the truth (from the true pose, 2.2 against 3.3 deg on 100 selection pairs) at
+    /// about twice the network's time. Matters for `--pose-refine none`; as served the
+    /// refinement sets the precision
+    #[arg(long, value_name = "N")]
+    pose_internal_divisor: Option<usize>,
     /// Largest cloud (points, each of source and target) a request may carry. Sets the size of
     /// the preallocated reply memory: max_clients * 2 * max_in_flight * 3 * N * 12 bytes.
     #[arg(long, default_value_t = rcp_proto::DEFAULT_MAX_POINTS)]
@@ -258,7 +265,7 @@ fn main() -> ExitCode {
     // What follows the networks, for an operator reading the log (the wire has no field).
     let refinements = match config.estimator {
         EstimatorKind::Rcp => format!(
-            " flow_refine={}{} pose_refine={}{} feature_start={}{}",
+            " flow_refine={}{} pose_refine={}{} feature_start={}{}{}",
             args.flow_refine
                 .to_possible_value()
                 .expect("a value")
@@ -294,7 +301,10 @@ fn main() -> ExitCode {
                 format!(" rotation_range={}", args.pose_rotation_range)
             } else {
                 String::new()
-            }
+            },
+            args.pose_internal_divisor
+                .map(|d| format!(" pose_internal_divisor={d}"))
+                .unwrap_or_default()
         ),
         EstimatorKind::Icp => String::new(),
     };
@@ -340,6 +350,7 @@ fn estimator_options(args: &Args) -> EstimatorOptions {
         pose_feature_search: args.pose_feature_search,
         pose_feature_start: args.pose_feature_start,
         pose_second_start: args.pose_second_start,
+        pose_internal_divisor: args.pose_internal_divisor,
         icp: IcpSettings {
             max_iterations: args.icp_max_iterations,
             max_correspondence_distance: args
@@ -378,5 +389,8 @@ mod tests {
         let start_on = Args::parse_from(["rcpd", "--pose-feature-start", "true"]);
         assert!(estimator_options(&start_on).pose_feature_start);
         assert!(Args::try_parse_from(["rcpd", "--pose-feature-start", "maybe"]).is_err());
+        let half = Args::parse_from(["rcpd", "--pose-internal-divisor", "2"]);
+        assert_eq!(estimator_options(&half).pose_internal_divisor, Some(2));
+        assert!(Args::try_parse_from(["rcpd", "--pose-internal-divisor", "half"]).is_err());
     }
 }

@@ -83,6 +83,13 @@ impl RcpEstimator {
         if let Some(on) = options.pose_second_start {
             pose.set_second_start(on);
         }
+        if let Some(d) = options.pose_internal_divisor {
+            pose.set_internal_divisor(d)
+                .map_err(|source| RcpLoadError::Pose {
+                    origin: "--pose-internal-divisor".to_string(),
+                    source,
+                })?;
+        }
         pose.set_rotation_range_deg(options.pose_rotation_range_deg)
             .map_err(|source| RcpLoadError::Pose {
                 origin: "--pose-rotation-range".to_string(),
@@ -237,5 +244,24 @@ mod tests {
             .unwrap();
             assert_eq!(est.pose.net().config().second_start, want, "{flag:?}");
         }
+    }
+
+    #[test]
+    fn pose_internal_divisor_follows_the_flag_or_the_weights_and_refuses_other_values() {
+        let options = |d: Option<usize>| EstimatorOptions {
+            flow_refine: crate::estimator::FlowRefine::None,
+            pose_refine: PoseRefine::None,
+            pose_internal_divisor: d,
+            ..EstimatorOptions::default()
+        };
+        for (flag, want) in [(None, 4), (Some(2), 2), (Some(4), 4)] {
+            let est = RcpEstimator::load(&options(flag)).unwrap();
+            assert_eq!(est.pose.net().config().internal_divisor, want, "{flag:?}");
+        }
+        let e = RcpEstimator::load(&options(Some(3)))
+            .err()
+            .expect("3 refused");
+        let text = format!("{e}");
+        assert!(text.contains("--pose-internal-divisor"), "{text}");
     }
 }

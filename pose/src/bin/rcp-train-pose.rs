@@ -83,9 +83,10 @@ struct Args {
     /// Validation pairs (seeds 0..count of the validation split)
     #[arg(long, default_value_t = 8)]
     val_count: usize,
-    /// Internal resolution divisor of a new run (4: 1/4 of the input points, 2: 1/2)
-    #[arg(long, default_value_t = 4)]
-    internal_divisor: usize,
+    /// New runs and --init-from: internal resolution divisor (4: 1/4 of the input points, 2:
+    /// 1/2) [default: 4, or the file's]. Stored in the weights
+    #[arg(long)]
+    internal_divisor: Option<usize>,
     /// Iterations of the validation runs (default: --iterations)
     #[arg(long)]
     val_iterations: Option<usize>,
@@ -217,12 +218,13 @@ fn main() -> Result<()> {
             || args.overlap_weight.is_some()
             || args.point_to_plane
             || args.distance_kernel.is_some()
+            || args.internal_divisor.is_some()
             || args.released_start
             || near_flags
             || protocol_flags)
     {
         bail!(
-            "--matching-weight, --overlap-weight, --point-to-plane, --distance-kernel, --released-start, the near-start flags (--near-start-share, --near-start-angle-deg, --near-start-shift) and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
+            "--matching-weight, --overlap-weight, --point-to-plane, --distance-kernel, --internal-divisor, --released-start, the near-start flags (--near-start-share, --near-start-angle-deg, --near-start-shift) and the protocol flags (--max-angle-deg, --start-angle-deg, --angle-ramp-steps, --keep, --noise-sigma, --start-keep, --keep-ramp-steps) set how a run starts and are stored in its checkpoint; they cannot change with --resume"
         );
     }
     if args.init_from.is_some() && protocol_flags {
@@ -307,7 +309,7 @@ fn main() -> Result<()> {
             PoseConfig::training_start()
         };
         let cfg = PoseConfig {
-            internal_divisor: args.internal_divisor,
+            internal_divisor: args.internal_divisor.unwrap_or(4),
             ..start
         };
         let d = TrainProtocol::default();
@@ -330,6 +332,9 @@ fn main() -> Result<()> {
     }
     if args.point_to_plane {
         tr.net.set_point_to_plane(true);
+    }
+    if let Some(d) = args.internal_divisor {
+        tr.net.set_internal_divisor(d)?;
     }
     if let Some(c) = args.distance_kernel {
         tr.net.set_distance_kernel(c)?;
