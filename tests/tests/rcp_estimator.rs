@@ -392,31 +392,67 @@ fn rcpd_serves_poses_with_a_thinned_search_and_refuses_a_stride_out_of_range() {
         assert_ne!(w, t, "stride 4 fits other points than stride 1");
     }
     for bad in ["0", "5"] {
-        let mut child = std::process::Command::new(bin("rcpd"))
-            .args(["--service", &unique_service("pose-stride-bad")])
-            .args(["--pose-search-stride", bad])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .expect("run rcpd");
-        let started = std::time::Instant::now();
-        let status = loop {
-            if let Some(status) = child.try_wait().expect("wait for rcpd") {
-                break status;
-            }
-            if started.elapsed() > Duration::from_secs(20) {
-                child.kill().ok();
-                panic!("rcpd accepted --pose-search-stride {bad} and kept running");
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        };
-        let mut stderr = String::new();
-        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
+        let (status, stderr) = rcpd_refusing("--pose-search-stride", bad);
         assert!(
             !status.success() && stderr.contains("--pose-search-stride"),
             "stride {bad}: {stderr}"
         );
     }
+}
+
+/// Runs rcpd with `--FLAG BAD` and waits for it to exit (it must, within 20 s): its exit
+/// status and standard error.
+fn rcpd_refusing(flag: &str, bad: &str) -> (std::process::ExitStatus, String) {
+    let mut child = std::process::Command::new(bin("rcpd"))
+        .args(["--service", &unique_service("refused")])
+        .args([flag, bad])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run rcpd");
+    let started = std::time::Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait for rcpd") {
+            break status;
+        }
+        if started.elapsed() > Duration::from_secs(20) {
+            child.kill().ok();
+            panic!("rcpd accepted {flag} {bad} and kept running");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
+    (status, stderr)
+}
+
+/// `--pose-internal-divisor 2` runs the pose network on half of the input points instead of
+/// the trained quarter (shown in the ready line): with `--pose-refine none`, validation pair
+/// 9000036 gets another network pose than at 4, both within 2 degrees and 0.02 of the truth
+/// (0.87 deg at 1/4, 0.12 at 1/2 in session 19). 3 stops the daemon with a message naming the
+/// flag.
+#[test]
+fn rcpd_runs_the_pose_network_at_the_internal_level_it_is_told() {
+    let served = |value| {
+        pose_served_with(
+            ("--pose-internal-divisor", "pose_internal_divisor"),
+            Some(value),
+            value,
+            &["--pose-refine", "none"],
+            9_000_036,
+        )
+    };
+    let (quarter, (rot4, off4)) = served("4");
+    let (half, (rot2, off2)) = served("2");
+    assert!(!quarter.refined && !half.refined);
+    assert!(rot4 < 2.0 && off4 < 0.02, "1/4: {rot4} deg, {off4} off");
+    assert!(rot2 < 2.0 && off2 < 0.02, "1/2: {rot2} deg, {off2} off");
+    assert_ne!(quarter.transform, half.transform);
+    let (status, stderr) = rcpd_refusing("--pose-internal-divisor", "3");
+    assert!(
+        !status.success() && stderr.contains("--pose-internal-divisor"),
+        "{stderr}"
+    );
 }
 
 /// Starts rcpd (one worker, and `also`) with `--FLAG VALUE` when `value` is given, checks
