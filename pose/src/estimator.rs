@@ -25,6 +25,8 @@ pub struct RcpPoseEstimator {
     search: SearchOptions,
     /// [`RcpPoseEstimator::set_feature_start`].
     feature_start: bool,
+    /// [`RcpPoseEstimator::set_feature_start_count`].
+    feature_start_count: usize,
 }
 
 impl RcpPoseEstimator {
@@ -37,6 +39,7 @@ impl RcpPoseEstimator {
             rotation_range_deg: default_rotation_range_deg(),
             search: SearchOptions::SERVED,
             feature_start: false,
+            feature_start_count: 1,
         })
     }
 
@@ -55,6 +58,7 @@ impl RcpPoseEstimator {
             rotation_range_deg: default_rotation_range_deg(),
             search: SearchOptions::SERVED,
             feature_start: false,
+            feature_start_count: 1,
         })
     }
 
@@ -179,6 +183,26 @@ impl RcpPoseEstimator {
         self.feature_start
     }
 
+    /// With [`Self::set_feature_start`], how many of the [`feature_hypotheses`] (the most
+    /// inliers first) each start a run of the network's iterations besides its own (1, the
+    /// default, ..= [`FEATURE_RANSAC`]`.hypotheses`); the cheapest run is the answer. Each run
+    /// costs about as much as the network's own iterations.
+    pub fn set_feature_start_count(&mut self, count: usize) -> Result<(), PoseError> {
+        if !(1..=FEATURE_RANSAC.hypotheses).contains(&count) {
+            return Err(PoseError::Input(format!(
+                "feature start count {count}: must be in 1..={}",
+                FEATURE_RANSAC.hypotheses
+            )));
+        }
+        self.feature_start_count = count;
+        Ok(())
+    }
+
+    /// How many feature hypotheses start runs ([`Self::set_feature_start_count`]).
+    pub fn feature_start_count(&self) -> usize {
+        self.feature_start_count
+    }
+
     /// How [`RcpPoseEstimator::pose_refined_by_plane_icp`] searches.
     pub fn search_options(&self) -> SearchOptions {
         self.search
@@ -231,16 +255,18 @@ impl RcpPoseEstimator {
         if !self.feature_start {
             return own_only();
         }
-        let Some((start, _)) = feature_hypotheses(src, tgt, self.rotation_range_deg)
+        let starts: Vec<RigidTransform> = feature_hypotheses(src, tgt, self.rotation_range_deg)
             .into_iter()
-            .next()
-        else {
+            .take(self.feature_start_count)
+            .map(|(start, _)| start)
+            .collect();
+        if starts.is_empty() {
             return own_only();
-        };
-        // both runs in one pass; the second only ever adds an answer: where the pass fails,
-        // the own run alone stands (or fails as it would without the option)
+        }
+        // all runs in one pass; the others only ever add answers: where the pass fails, the
+        // own run alone stands (or fails as it would without the option)
         self.net
-            .forward_or_from(src, tgt, iterations, self.mode, &start)
+            .forward_or_from(src, tgt, iterations, self.mode, &starts)
             .or_else(|_| own_only())
     }
 
@@ -2008,6 +2034,35 @@ mod tests {
             turned < 2.5 && off < 0.05 * scale,
             "placed: {turned} deg; the source's centre {off} m off"
         );
+    }
+
+    /// More feature starts add runs, and the answer is the cheapest: its trimmed alignment cost
+    /// never rises with the count, and one start is the session-18 answer. Counts outside
+    /// 1..=10 are refused.
+    #[test]
+    fn more_feature_starts_never_give_a_costlier_answer() {
+        let mut est = shipped();
+        assert_eq!(est.feature_start_count(), 1);
+        for bad in [0, FEATURE_RANSAC.hypotheses + 1] {
+            let e = est.set_feature_start_count(bad).unwrap_err().to_string();
+            assert!(e.contains(&format!("feature start count {bad}")), "{e}");
+        }
+        est.set_feature_start(true);
+        for seed in [9_000_002, 9_000_042] {
+            let p = generate_pose_pair(ShapeSplit::Validation, seed);
+            let index = rcp_geom::GridIndex::new(&p.tgt);
+            let mut last_cost = f32::INFINITY;
+            for count in [1, 3, 10] {
+                est.set_feature_start_count(count).unwrap();
+                let pose = est.pose(&p.src, &p.tgt, 3).unwrap();
+                let cost = crate::net::trimmed_alignment_cost(&pose.apply_all(&p.src), &index);
+                assert!(
+                    cost <= last_cost,
+                    "{seed}: {count} starts cost {cost} > {last_cost}"
+                );
+                last_cost = cost;
+            }
+        }
     }
 
     /// With the residual head's scale 0 every pose is its iteration's auxiliary pose; with the

@@ -103,6 +103,8 @@ pub struct EvalReport {
     /// the network also iterated from matched FPFH features and kept the cheaper run
     /// (`--feature-start`)
     pub feature_start: bool,
+    /// how many feature hypotheses started runs (`--feature-start-count`)
+    pub feature_start_count: usize,
     pub model: Summary,
     pub icp: Summary,
     pub mean_model_ms: f64,
@@ -311,6 +313,7 @@ pub fn evaluate_with(
         second_start: est.net().config().second_start,
         // the true-overlap diagnostic runs from the network's own start only
         feature_start: est.feature_start() && !opts.oracle_confidence,
+        feature_start_count: est.feature_start_count(),
         model: summarise(&results.iter().map(|r| r.model).collect::<Vec<_>>()),
         icp: summarise(&results.iter().map(|r| r.icp).collect::<Vec<_>>()),
         mean_model_ms: results.iter().map(|r| r.model_ms).sum::<f64>() / n,
@@ -388,10 +391,12 @@ pub fn format_table(r: &EvalReport) -> String {
         } else {
             "the network's start"
         },
-        if r.feature_start {
-            ", and the start matched FPFH features give (the cheaper run kept)"
-        } else {
-            ""
+        match (r.feature_start, r.feature_start_count) {
+            (false, _) => String::new(),
+            (true, 1) => ", and the start matched FPFH features give (the cheaper run kept)".into(),
+            (true, n) => format!(
+                ", and the {n} starts matched FPFH features give most (the cheapest run kept)"
+            ),
         }
     );
     out += "| method | MAE(R) deg | MAE(t) | Error(R) deg | Error(t) | median Error(R) | median Error(t) | ms/pair |\n";
@@ -535,6 +540,10 @@ pub struct EvalPoseArgs {
     /// `--oracle-confidence`, which runs from the network's start
     #[arg(long, value_name = "BOOL")]
     pub feature_start: Option<bool>,
+    /// With `--feature-start true`: how many feature hypotheses (most inliers first) each
+    /// start a run, as `rcpd --pose-feature-start-count` (default 1)
+    #[arg(long, value_name = "N")]
+    pub feature_start_count: Option<usize>,
     /// Iterate also from ICP's start and keep the better-aligned pose (`true`), or not
     /// (`false`), instead of what the weights' metadata says
     #[arg(long)]
@@ -612,6 +621,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     if let Some(on) = args.feature_start {
         est.set_feature_start(on);
+    }
+    if let Some(n) = args.feature_start_count {
+        est.set_feature_start_count(n)?;
     }
     eprintln!(
         "batch norms: {}",

@@ -105,9 +105,9 @@ struct Variant<'a> {
     confidences: Option<ConfidenceOverride<'a>>,
     /// The iterations' start instead of the network's initial pose.
     start: Option<&'a rcp_geom::RigidTransform>,
-    /// Also a run of the iterations from this start, on the same features; the cheaper run
-    /// is the answer ([`RcpPoseNet::forward_or_from`]).
-    also_from: Option<&'a rcp_geom::RigidTransform>,
+    /// Also a run of the iterations from each of these starts, on the same features; the
+    /// cheapest run is the answer ([`RcpPoseNet::forward_or_from`]).
+    also_from: &'a [rcp_geom::RigidTransform],
 }
 
 impl Variant<'_> {
@@ -115,7 +115,7 @@ impl Variant<'_> {
         fused_attention: true,
         confidences: None,
         start: None,
-        also_from: None,
+        also_from: &[],
     };
 }
 
@@ -415,19 +415,20 @@ impl RcpPoseNet {
         self.forward_attention(src, tgt, iterations, mode, variant)
     }
 
-    /// Of [`Self::forward`] and [`Self::forward_from`] `start`, the run whose final pose has
-    /// the lower [`trimmed_alignment_cost`] (the own run on a tie), as the second start is
-    /// chosen. One pass: both runs share the pyramids, the features and their matching.
+    /// Of [`Self::forward`] and [`Self::forward_from`] each of `starts`, the run whose final
+    /// pose has the lowest [`trimmed_alignment_cost`] (the earlier run on a tie, the own run
+    /// first), as the second start is chosen. One pass: the runs share the pyramids, the
+    /// features and their matching.
     pub fn forward_or_from(
         &self,
         src: &[[f32; 3]],
         tgt: &[[f32; 3]],
         iterations: usize,
         mode: Mode,
-        start: &rcp_geom::RigidTransform,
+        starts: &[rcp_geom::RigidTransform],
     ) -> Result<PoseOutput> {
         let variant = Variant {
-            also_from: Some(start),
+            also_from: starts,
             ..Variant::SERVED
         };
         self.forward_attention(src, tgt, iterations, mode, variant)
@@ -499,9 +500,10 @@ impl RcpPoseNet {
                 weighted_kabsch_with_prior(&l.t4, &(&l.t4 + &flow_lr)?, &uniform, Some(&prior))?
             }
         };
-        let also_start = also_from
+        let also_starts = also_from
+            .iter()
             .map(|t| PoseTensors::from_rigid(t, dt))
-            .transpose()?;
+            .collect::<Result<Vec<_>>>()?;
         let output = |track: Track| PoseOutput {
             poses: track.poses,
             auxiliary: track.auxiliary,
@@ -530,11 +532,14 @@ impl RcpPoseNet {
                 auxiliary: Vec::new(),
                 confidence_logits: Vec::new(),
             };
-            let own = only(initial);
-            return Ok(output(match also_start {
-                Some(other) => cheaper(&GridIndex::new(&tp.levels.p1), own, only(other)),
-                None => own,
-            }));
+            let mut track = only(initial);
+            if !also_starts.is_empty() {
+                let index = GridIndex::new(&tp.levels.p1);
+                for other in also_starts {
+                    track = cheaper(&index, track, only(other));
+                }
+            }
+            return Ok(output(track));
         }
         let given_weights = match confidences {
             Some(f) => {
@@ -577,7 +582,7 @@ impl RcpPoseNet {
             let other = self.iterate(&run, icp_start, iterations)?;
             track = cheaper(&run.target_index, track, other);
         }
-        if let Some(other) = also_start {
+        for other in also_starts {
             let other = self.iterate(&run, other, iterations)?;
             track = cheaper(&run.target_index, track, other);
         }
@@ -1120,7 +1125,13 @@ mod tests {
         for (start, from_wins) in [(other, None), (truth, Some(true))] {
             for iterations in [2, 0] {
                 let both = net
-                    .forward_or_from(&pair.src, &pair.tgt, iterations, Mode::Eval, &start)
+                    .forward_or_from(
+                        &pair.src,
+                        &pair.tgt,
+                        iterations,
+                        Mode::Eval,
+                        std::slice::from_ref(&start),
+                    )
                     .unwrap();
                 let own = net
                     .forward(&pair.src, &pair.tgt, iterations, Mode::Eval)

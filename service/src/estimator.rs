@@ -182,6 +182,9 @@ pub struct EstimatorOptions {
     /// The registration network also iterates from matched FPFH features and keeps the
     /// cheaper run (`rcp_pose::RcpPoseEstimator::set_feature_start`).
     pub pose_feature_start: bool,
+    /// How many feature hypotheses start such runs
+    /// (`rcp_pose::RcpPoseEstimator::set_feature_start_count`).
+    pub pose_feature_start_count: usize,
     /// Whether the registration network also iterates from ICP's start and keeps the
     /// better-aligned pose; `None` = what the weights' metadata says.
     pub pose_second_start: Option<bool>,
@@ -209,6 +212,7 @@ impl Default for EstimatorOptions {
             pose_far_slides: rcp_pose::estimator::SearchOptions::SERVED.far_slides,
             pose_feature_search: rcp_pose::estimator::SearchOptions::SERVED.feature_search,
             pose_feature_start: false,
+            pose_feature_start_count: 1,
             pose_second_start: None,
             pose_internal_divisor: None,
             icp: crate::icp::IcpSettings::default(),

@@ -125,6 +125,11 @@ struct Args {
     /// none`. `false` (default): the network's own start, as in the paper.
     #[arg(long, value_name = "BOOL", default_value_t = false, action = clap::ArgAction::Set)]
     pose_feature_start: bool,
+    /// With `--pose-feature-start true`: how many of the RANSAC hypotheses (most inliers
+    /// first, 1..=10) each start a run of the network's iterations; the run of lowest trimmed
+    /// alignment cost answers. Each run costs about as much as the network's own
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pose_feature_start_count: usize,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
     /// pose, at twice the cost (one run more with `--pose-feature-start true`); `false`: the
@@ -295,7 +300,11 @@ fn main() -> ExitCode {
             } else {
                 String::new()
             },
-            args.pose_feature_start,
+            if args.pose_feature_start && args.pose_feature_start_count > 1 {
+                format!("true feature_start_count={}", args.pose_feature_start_count)
+            } else {
+                args.pose_feature_start.to_string()
+            },
             if args.pose_feature_start && args.pose_refine != PoseRefine::Plane {
                 // the range bounds the features' start; with plane it is shown above
                 format!(" rotation_range={}", args.pose_rotation_range)
@@ -349,6 +358,7 @@ fn estimator_options(args: &Args) -> EstimatorOptions {
         pose_far_slides: args.pose_far_slides,
         pose_feature_search: args.pose_feature_search,
         pose_feature_start: args.pose_feature_start,
+        pose_feature_start_count: args.pose_feature_start_count,
         pose_second_start: args.pose_second_start,
         pose_internal_divisor: args.pose_internal_divisor,
         icp: IcpSettings {
@@ -389,6 +399,8 @@ mod tests {
         let start_on = Args::parse_from(["rcpd", "--pose-feature-start", "true"]);
         assert!(estimator_options(&start_on).pose_feature_start);
         assert!(Args::try_parse_from(["rcpd", "--pose-feature-start", "maybe"]).is_err());
+        let three = Args::parse_from(["rcpd", "--pose-feature-start-count", "3"]);
+        assert_eq!(estimator_options(&three).pose_feature_start_count, 3);
         let half = Args::parse_from(["rcpd", "--pose-internal-divisor", "2"]);
         assert_eq!(estimator_options(&half).pose_internal_divisor, Some(2));
         assert!(Args::try_parse_from(["rcpd", "--pose-internal-divisor", "half"]).is_err());

@@ -104,6 +104,11 @@ impl RcpEstimator {
         pose.set_far_slides(options.pose_far_slides);
         pose.set_feature_search(options.pose_feature_search);
         pose.set_feature_start(options.pose_feature_start);
+        pose.set_feature_start_count(options.pose_feature_start_count)
+            .map_err(|source| RcpLoadError::Pose {
+                origin: "--pose-feature-start-count".to_string(),
+                source,
+            })?;
         Ok(Self {
             flow,
             pose,
@@ -263,5 +268,20 @@ mod tests {
             .expect("3 refused");
         let text = format!("{e}");
         assert!(text.contains("--pose-internal-divisor"), "{text}");
+    }
+
+    #[test]
+    fn a_feature_start_count_outside_the_hypotheses_is_refused_naming_the_flag() {
+        for bad in [0, 11] {
+            let e = RcpEstimator::load(&EstimatorOptions {
+                pose_feature_start: true,
+                pose_feature_start_count: bad,
+                ..EstimatorOptions::default()
+            })
+            .err()
+            .expect("refused");
+            let text = format!("{e}");
+            assert!(text.contains("--pose-feature-start-count"), "{bad}: {text}");
+        }
     }
 }
