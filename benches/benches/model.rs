@@ -5,7 +5,9 @@
 //! `model/pose`: the shipped registration network (`rcp_pose::RcpPoseEstimator::pose`, 7
 //! iterations) on a 2048-point validation pair, from its own initial pose (`own-start`) and
 //! also from matched FPFH features, the cheaper run kept (`feature-start`, `rcpd
-//! --pose-feature-start true`).
+//! --pose-feature-start true`), at 1/4 of the points and at 1/2 (`-half`, `rcpd
+//! --pose-internal-divisor 2`), and from the 3 best feature hypotheses (`feature-start-3-half`,
+//! `--pose-feature-start-count 3`).
 //!
 //! `cargo bench -p rcp-benches --bench model` (MIMALLOC_PURGE_DELAY=-1 keeps freed pages).
 
@@ -116,8 +118,18 @@ fn pose(c: &mut Criterion) {
     let pair = rcp_sim::generate_pose_pair(rcp_sim::ShapeSplit::Validation, 1_000_000);
     let mut g = c.benchmark_group("model/pose");
     g.sample_size(10).measurement_time(Duration::from_secs(10));
-    for (name, on) in [("own-start", false), ("feature-start", true)] {
+    // (name, internal divisor, feature start, feature hypotheses that start runs); the
+    // divisor is set explicitly, whatever the weights' metadata says
+    for (name, divisor, on, count) in [
+        ("own-start", 4, false, 1),
+        ("feature-start", 4, true, 1),
+        ("own-start-half", 2, false, 1),
+        ("feature-start-half", 2, true, 1),
+        ("feature-start-3-half", 2, true, 3),
+    ] {
+        est.set_internal_divisor(divisor).unwrap();
         est.set_feature_start(on);
+        est.set_feature_start_count(count).unwrap();
         g.bench_function(format!("{name}/2048, 7 iterations"), |b| {
             b.iter(|| black_box(est.pose(&pair.src, &pair.tgt, 7).unwrap()))
         });
