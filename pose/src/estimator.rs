@@ -173,7 +173,7 @@ impl RcpPoseEstimator {
     /// [`RcpPoseNet::forward_or_from`]); the served refinement's
     /// answers stay as good as they were (0.49 to 0.49 and 0.51 to 0.52 deg). Pairs whose
     /// features give no hypothesis, or whose run from it fails, run from the network's start
-    /// alone.
+    /// alone. [`Self::set_feature_start_count`] lets more hypotheses start runs.
     pub fn set_feature_start(&mut self, on: bool) {
         self.feature_start = on;
     }
@@ -2037,8 +2037,8 @@ mod tests {
     }
 
     /// More feature starts add runs, and the answer is the cheapest: its trimmed alignment cost
-    /// never rises with the count, and one start is the session-18 answer. Counts outside
-    /// 1..=10 are refused.
+    /// never rises with the count, and falls for some pairs; one start is the session-18 answer
+    /// (the network's own run or the best hypothesis's). Counts outside 1..=10 are refused.
     #[test]
     fn more_feature_starts_never_give_a_costlier_answer() {
         let mut est = shipped();
@@ -2048,21 +2048,35 @@ mod tests {
             assert!(e.contains(&format!("feature start count {bad}")), "{e}");
         }
         est.set_feature_start(true);
-        for seed in [9_000_002, 9_000_042] {
+        let mut fell = 0;
+        for seed in [9_000_002, 9_000_008, 9_000_042, 9_000_071] {
             let p = generate_pose_pair(ShapeSplit::Validation, seed);
             let index = rcp_geom::GridIndex::new(&p.tgt);
-            let mut last_cost = f32::INFINITY;
+            let cost_of = |t: &RigidTransform| {
+                crate::net::trimmed_alignment_cost(&t.apply_all(&p.src), &index)
+            };
+            let best = feature_hypotheses(&p.src, &p.tgt, est.rotation_range_deg())[0].0;
+            let one = est
+                .net()
+                .forward_or_from(&p.src, &p.tgt, 3, est.mode(), &[best])
+                .unwrap();
+            let one = one.poses.last().unwrap().to_rigid().unwrap();
+            let mut costs = Vec::new();
             for count in [1, 3, 10] {
                 est.set_feature_start_count(count).unwrap();
                 let pose = est.pose(&p.src, &p.tgt, 3).unwrap();
-                let cost = crate::net::trimmed_alignment_cost(&pose.apply_all(&p.src), &index);
-                assert!(
-                    cost <= last_cost,
-                    "{seed}: {count} starts cost {cost} > {last_cost}"
-                );
-                last_cost = cost;
+                if count == 1 {
+                    assert_eq!(pose, one, "{seed}: one start");
+                }
+                costs.push(cost_of(&pose));
             }
+            assert!(
+                costs[1] <= costs[0] && costs[2] <= costs[1],
+                "{seed}: {costs:?}"
+            );
+            fell += usize::from(costs[2] < costs[0]);
         }
+        assert!(fell > 0, "ten starts never found a cheaper run");
     }
 
     /// With the residual head's scale 0 every pose is its iteration's auxiliary pose; with the

@@ -581,6 +581,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
             rcp_model::MAX_ITERATIONS
         );
     }
+    if args.feature_start_count.is_some_and(|n| n != 1) && args.feature_start != Some(true) {
+        bail!("--feature-start-count needs --feature-start true: without it no feature start runs");
+    }
     if args.feature_start == Some(true) && args.oracle_confidence {
         bail!(
             "--feature-start true and --oracle-confidence: the diagnostic runs from the \
@@ -689,6 +692,11 @@ mod tests {
             let cli = <Cli as clap::Parser>::try_parse_from(argv).unwrap();
             format!("{:#}", run_cli(&cli.eval).unwrap_err())
         };
+        let count = run(&["--feature-start-count", "3"]);
+        assert!(
+            count.contains("--feature-start-count needs --feature-start true"),
+            "{count}"
+        );
         let both = run(&["--feature-start", "true", "--oracle-confidence"]);
         assert!(
             both.contains("--feature-start true and --oracle-confidence"),

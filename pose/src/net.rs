@@ -255,8 +255,13 @@ fn pyramid(points: &[[f32; 3]], div: usize, dt: DType) -> Result<Pyramid> {
                 p32,
             })
         }
-        other => bail!("internal_divisor {other}: supported values are 2 and 4"),
+        other => bail!("{}", divisor_problem(other)),
     }
+}
+
+/// What is wrong with an internal divisor other than 2 and 4.
+fn divisor_problem(divisor: usize) -> String {
+    format!("internal divisor {divisor}: supported values are 2 and 4")
 }
 
 /// `[1, 6]` head output -> residual pose (rotation from the normalised quaternion
@@ -373,7 +378,7 @@ impl RcpPoseNet {
     /// where their steps end nearer the truth (session 19, pose/README).
     pub fn set_internal_divisor(&mut self, divisor: usize) -> Result<()> {
         if !matches!(divisor, 2 | 4) {
-            bail!("internal divisor {divisor}: supported values are 2 and 4");
+            bail!("{}", divisor_problem(divisor));
         }
         self.cfg.internal_divisor = divisor;
         Ok(())
@@ -511,19 +516,25 @@ impl RcpPoseNet {
             initial_flow: initial_flow.clone(),
             confidence_logits: track.confidence_logits,
         };
-        // of two runs, the one whose final pose costs less (the first on a tie or a NaN cost; a
-        // final pose that is no rotation costs infinitely much)
-        let cheaper = |target_index: &GridIndex, first: Track, second: Track| -> Track {
+        // of two runs (the first with its cost), the one whose final pose costs less, with its
+        // cost (the first on a tie or a NaN cost; a final pose that is no rotation costs
+        // infinitely much)
+        let cheaper = |target_index: &GridIndex,
+                       (first, first_cost): (Track, Option<f32>),
+                       second: Track|
+         -> (Track, Option<f32>) {
             let cost = |track: &Track| {
                 let last = track.poses.last().expect("at least the start");
                 last.to_rigid().map_or(f32::INFINITY, |t| {
                     trimmed_alignment_cost(&t.apply_all(src), target_index)
                 })
             };
-            if cost(&second) < cost(&first) {
-                second
+            let first_cost = first_cost.unwrap_or_else(|| cost(&first));
+            let second_cost = cost(&second);
+            if second_cost < first_cost {
+                (second, Some(second_cost))
             } else {
-                first
+                (first, Some(first_cost))
             }
         };
         if iterations == 0 {
@@ -532,14 +543,14 @@ impl RcpPoseNet {
                 auxiliary: Vec::new(),
                 confidence_logits: Vec::new(),
             };
-            let mut track = only(initial);
+            let mut best = (only(initial), None);
             if !also_starts.is_empty() {
                 let index = GridIndex::new(&tp.levels.p1);
                 for other in also_starts {
-                    track = cheaper(&index, track, only(other));
+                    best = cheaper(&index, best, only(other));
                 }
             }
-            return Ok(output(track));
+            return Ok(output(best.0));
         }
         let given_weights = match confidences {
             Some(f) => {
@@ -571,7 +582,7 @@ impl RcpPoseNet {
             mode,
             fused_attention,
         };
-        let mut track = self.iterate(&run, initial, iterations)?;
+        let mut best = (self.iterate(&run, initial, iterations)?, None);
         if self.cfg.second_start && mode != Mode::Train && start.is_none() {
             // ICP's start: identity rotation, centroid onto centroid
             let shift = (tp.levels.t1.mean_keepdim(0)? - l.t1.mean_keepdim(0)?)?;
@@ -580,13 +591,13 @@ impl RcpPoseNet {
                 translation: shift,
             };
             let other = self.iterate(&run, icp_start, iterations)?;
-            track = cheaper(&run.target_index, track, other);
+            best = cheaper(&run.target_index, best, other);
         }
         for other in also_starts {
             let other = self.iterate(&run, other, iterations)?;
-            track = cheaper(&run.target_index, track, other);
+            best = cheaper(&run.target_index, best, other);
         }
-        Ok(output(track))
+        Ok(output(best.0))
     }
 
     /// The iterations from `start` (see the module documentation).

@@ -219,17 +219,18 @@ const NEAR_START_KEYS: [&str; 3] = [
 impl NearStart {
     /// Checks the ranges: share in [0, 1], angle in [0, 90] degrees, shift in [0, 1].
     pub fn check(&self) -> Result<(), PoseError> {
-        let ok = (0.0..=1.0).contains(&self.share)
-            && (0.0..=90.0).contains(&self.max_angle_deg)
-            && (0.0..=1.0).contains(&self.max_shift);
-        if ok {
-            Ok(())
-        } else {
-            Err(PoseError::Input(format!(
-                "near starts: share {} must be in [0, 1], angle {} deg in [0, 90], shift {} in [0, 1]",
-                self.share, self.max_angle_deg, self.max_shift
-            )))
+        for (what, v, limit) in [
+            ("share", self.share, 1.0),
+            ("largest angle (deg)", self.max_angle_deg, 90.0),
+            ("largest shift", self.max_shift, 1.0),
+        ] {
+            if !(0.0..=limit).contains(&v) {
+                return Err(PoseError::Input(format!(
+                    "near starts: {what} {v} must be in [0, {limit}]"
+                )));
+            }
         }
+        Ok(())
     }
 
     pub fn to_metadata(&self) -> Vec<(String, String)> {
@@ -555,10 +556,10 @@ impl Trainer {
         }
         // exported weights of an EMA run name its decay but hold no average: a weights-only
         // file starts without one (`enable_ema` starts a fresh one at its weights)
-        let decay = match w.others.is_empty() {
-            true => None,
-            false => w.metadata.get(EMA_DECAY_KEY),
-        };
+        let decay = w
+            .metadata
+            .get(EMA_DECAY_KEY)
+            .filter(|_| !w.others.is_empty());
         let ema = match decay {
             None => None,
             Some(v) => {
@@ -910,8 +911,9 @@ pub fn training_pairs_for_step(
         .collect()
 }
 
-/// The starts of the pairs of optimiser step `step` ([`training_pairs_for_step`]) under
-/// `near`: pair number `step * per_step + k` is drawn by [`NearStart::start_for`].
+/// The starts of `pairs`, all the pairs of optimiser step `step` as
+/// [`training_pairs_for_step`] gives them, under `near`: pair number `step * pairs.len() + k`
+/// is drawn by [`NearStart::start_for`].
 pub fn training_starts_for_step(
     seed: u64,
     step: u64,

@@ -127,12 +127,13 @@ struct Args {
     pose_feature_start: bool,
     /// With `--pose-feature-start true`: how many of the RANSAC hypotheses (most inliers
     /// first, 1..=10) each start a run of the network's iterations; the run of lowest trimmed
-    /// alignment cost answers. Each run costs about as much as the network's own
+    /// alignment cost answers. Each run costs about as much as the network's own iterations.
+    /// Other than 1 only with `--pose-feature-start true`
     #[arg(long, value_name = "N", default_value_t = 1)]
     pose_feature_start_count: usize,
     /// `true`: `pose` requests with `--estimator rcp` also run the network's iterations from
     /// ICP's start (identity rotation, centroids matched) and answer with the better-aligned
-    /// pose, at twice the cost (one run more with `--pose-feature-start true`); `false`: the
+    /// pose, at twice the cost (one run more beside those of `--pose-feature-start true`); `false`: the
     /// network's own start only. Default: what the pose weights' metadata says
     /// (`second_start`).
     #[arg(long)]

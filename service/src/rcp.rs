@@ -104,11 +104,18 @@ impl RcpEstimator {
         pose.set_far_slides(options.pose_far_slides);
         pose.set_feature_search(options.pose_feature_search);
         pose.set_feature_start(options.pose_feature_start);
+        let count_problem = |source| RcpLoadError::Pose {
+            origin: "--pose-feature-start-count".to_string(),
+            source,
+        };
+        if !options.pose_feature_start && options.pose_feature_start_count != 1 {
+            return Err(count_problem(rcp_pose::PoseError::Input(format!(
+                "{} feature starts without --pose-feature-start true would never run",
+                options.pose_feature_start_count
+            ))));
+        }
         pose.set_feature_start_count(options.pose_feature_start_count)
-            .map_err(|source| RcpLoadError::Pose {
-                origin: "--pose-feature-start-count".to_string(),
-                source,
-            })?;
+            .map_err(count_problem)?;
         Ok(Self {
             flow,
             pose,
@@ -271,15 +278,22 @@ mod tests {
     }
 
     #[test]
-    fn a_feature_start_count_outside_the_hypotheses_is_refused_naming_the_flag() {
-        for bad in [0, 11] {
-            let e = RcpEstimator::load(&EstimatorOptions {
-                pose_feature_start: true,
-                pose_feature_start_count: bad,
-                ..EstimatorOptions::default()
-            })
-            .err()
-            .expect("refused");
+    fn the_feature_start_count_reaches_the_estimator_and_bad_ones_are_refused_naming_the_flag() {
+        let options = |on, count| EstimatorOptions {
+            flow_refine: crate::estimator::FlowRefine::None,
+            pose_refine: PoseRefine::None,
+            pose_feature_start: on,
+            pose_feature_start_count: count,
+            ..EstimatorOptions::default()
+        };
+        let est = RcpEstimator::load(&options(true, 3)).unwrap();
+        assert!(est.pose.feature_start());
+        assert_eq!(est.pose.feature_start_count(), 3);
+        // out of the hypotheses' range, or a count that would never run
+        for (on, bad) in [(true, 0), (true, 11), (false, 3)] {
+            let e = RcpEstimator::load(&options(on, bad))
+                .err()
+                .expect("refused");
             let text = format!("{e}");
             assert!(text.contains("--pose-feature-start-count"), "{bad}: {text}");
         }

@@ -346,7 +346,8 @@ fn main() -> Result<()> {
         tr.enable_ema(decay)?;
     }
     if near_flags {
-        let d = NearStart::default();
+        // flags not given keep what the run starts from (the file's, or no near starts)
+        let d = tr.near_start.clone();
         tr.set_near_start(NearStart {
             share: args.near_start_share.unwrap_or(d.share),
             max_angle_deg: args.near_start_angle_deg.unwrap_or(d.max_angle_deg),
