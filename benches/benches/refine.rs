@@ -18,7 +18,9 @@
 //!   `plane-doubted-stride4`). `plane-served` and `plane-doubted` run the whole search,
 //!   as `rcpd --pose-early-accept false` does; on validation pair 3000002, whose two starts
 //!   agree, `plane-agreed` is what rcpd serves by default (the two starts refined, and no
-//!   search) and `plane-agreed-full` the whole search from the same starts.
+//!   search) and `plane-agreed-full` the whole search from the same starts. On denser pairs
+//!   (2867 and 11469 points per cloud) `plane-dense-capped` searches random subsets of 2048
+//!   points (`rcpd --pose-search-max-points`, the default) and `plane-dense-every` every point.
 //!
 //! `RAYON_NUM_THREADS=1 cargo bench -p rcp-benches --bench refine` (one thread: one rcpd worker)
 
@@ -229,6 +231,46 @@ fn pose(c: &mut Criterion) {
                 ))
             })
         });
+    }
+    // `rcpd --pose-search-max-points`: denser protocol pairs (4096 and 16384 points per shape
+    // before the crops: validation pairs 9000003 and 9000004 of 2867 and 11469 points per
+    // cloud) from the network's and ICP's poses, the whole search on random subsets of 2048
+    // points and the last fit on every point (the default), and for the smaller pair on every
+    // point (`0`); on the larger one that takes about a minute per run, too long to bench
+    let dense = |seed: u64, points: usize| {
+        let cfg = SimConfig {
+            pose: PoseConfig {
+                points,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        generate_pose_detail(ShapeSplit::Validation, seed, &cfg).pair
+    };
+    for (pair, every_too) in [
+        (dense(9_000_003, 4096), true),
+        (dense(9_000_004, 16384), false),
+    ] {
+        let dense_starts = starts_of(&pair.src, &pair.tgt);
+        let n = pair.src.len();
+        let every = SearchOptions {
+            max_points: 0,
+            ..SearchOptions::FULL
+        };
+        let variants = [("capped", SearchOptions::FULL), ("every", every)];
+        for (name, search) in &variants[..if every_too { 2 } else { 1 }] {
+            g.bench_function(format!("plane-dense-{name}/{n}"), |b| {
+                b.iter(|| {
+                    black_box(refine_with_plane_icp_searched_from(
+                        &pair.src,
+                        &pair.tgt,
+                        &dense_starts,
+                        range,
+                        *search,
+                    ))
+                })
+            });
+        }
     }
     g.finish();
 }

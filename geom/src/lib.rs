@@ -29,7 +29,9 @@ pub use neighbours::{
 };
 pub use plane::{normals, point_to_plane_step};
 pub use refine::{IcpTarget, PatchRefineParams, refine_flow_by_patches, trimmed_icp, trimmed_mean};
-pub use sampling::{canonical_start, farthest_point_sampling, fibonacci_sphere, gather_points};
+pub use sampling::{
+    canonical_start, farthest_point_sampling, fibonacci_sphere, gather_points, random_subset,
+};
 pub use search::{ShiftGrid, best_shifts};
 pub use transform::RigidTransform;
 

@@ -13,6 +13,22 @@ pub fn canonical_start(points: &[[f32; 3]]) -> usize {
     best
 }
 
+/// `m` of `points` drawn uniformly without replacement, in their original order; all of them
+/// when there are at most `m`. Seeded, so the same cloud always gives the same subset. A
+/// random draw of a uniform surface sample is again one, at a lower density: what the
+/// registration protocol's clouds are, so distance settings chosen on them still hold
+/// (farthest-point sampling would even the spacing out instead).
+pub fn random_subset(points: &[[f32; 3]], m: usize, seed: u64) -> Vec<[f32; 3]> {
+    use rand::SeedableRng;
+    if points.len() <= m {
+        return points.to_vec();
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut idx = rand::seq::index::sample(&mut rng, points.len(), m).into_vec();
+    idx.sort_unstable();
+    idx.into_iter().map(|i| points[i]).collect()
+}
+
 /// Farthest-point sampling: `m` indices into `points`, the first being `start`, each next one the
 /// point farthest from all chosen so far (ties go to the lowest index, so the order is
 /// deterministic). Returns all indices in FPS order when `m >= points.len()`.
@@ -99,6 +115,32 @@ mod tests {
     use crate::squared_distance;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn a_random_subset_keeps_m_distinct_points_in_order_and_repeats_for_its_seed() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let points: Vec<[f32; 3]> = (0..5000)
+            .map(|i| [i as f32, rng.random::<f32>(), rng.random::<f32>()])
+            .collect();
+        let a = random_subset(&points, 2048, 1);
+        assert_eq!(a.len(), 2048);
+        // x is the point's index: strictly rising means distinct and in the cloud's order
+        assert!(a.windows(2).all(|w| w[0][0] < w[1][0]));
+        assert!(a.iter().all(|p| points[p[0] as usize] == *p));
+        assert_eq!(a, random_subset(&points, 2048, 1));
+        assert_ne!(a, random_subset(&points, 2048, 2));
+        // spread over the whole cloud, not a block of it
+        let first_half = a.iter().filter(|p| p[0] < 2500.0).count();
+        assert!(
+            (950..1100).contains(&first_half),
+            "{first_half} of 2048 in the first half"
+        );
+        assert_eq!(
+            random_subset(&points[..100], 2048, 1),
+            points[..100].to_vec()
+        );
+        assert!(random_subset(&[], 10, 1).is_empty());
+    }
 
     /// The definition, written out: recompute every distance to the chosen set each step.
     fn fps_by_definition(points: &[[f32; 3]], m: usize, start: usize) -> Vec<u32> {

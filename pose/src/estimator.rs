@@ -141,6 +141,26 @@ impl RcpPoseEstimator {
         self.search.stride
     }
 
+    /// The most points per cloud the search of
+    /// [`RcpPoseEstimator::pose_refined_by_plane_icp`] works on ([`SearchOptions::max_points`],
+    /// [`SEARCH_MAX_POINTS`] by default); 0 searches every point. Refused from 1 to below
+    /// [`THINNED_SEARCH_MIN_POINTS`], too few for a fit to keep a shape's outline.
+    pub fn set_search_max_points(&mut self, max_points: usize) -> Result<(), PoseError> {
+        if (1..THINNED_SEARCH_MIN_POINTS).contains(&max_points) {
+            return Err(PoseError::Input(format!(
+                "search max points {max_points}: give 0 (every point) or at least \
+                 {THINNED_SEARCH_MIN_POINTS}"
+            )));
+        }
+        self.search.max_points = max_points;
+        Ok(())
+    }
+
+    /// The cap of [`RcpPoseEstimator::set_search_max_points`] (0: none).
+    pub fn search_max_points(&self) -> usize {
+        self.search.max_points
+    }
+
     /// Whether [`RcpPoseEstimator::pose_refined_by_plane_icp`] answers without its search when
     /// the network's start and ICP's agree and the probe does not object
     /// ([`SearchOptions::early_accept`], on by default).
@@ -432,6 +452,10 @@ pub struct SearchOptions {
     /// ([`SearchPath::FeatureMatched`]). It reaches poses turned far from every start of the
     /// grids. Depth-camera views pay for it in vain, as for the far slides.
     pub feature_search: bool,
+    /// The search works on at most this many points of each cloud, a seeded random subset of
+    /// a larger one ([`SEARCH_MAX_POINTS`]); the answer's last fit then uses every point. 0:
+    /// the search uses every point, whatever the clouds' size.
+    pub max_points: usize,
 }
 
 impl SearchOptions {
@@ -441,17 +465,31 @@ impl SearchOptions {
         early_accept: true,
         far_slides: true,
         feature_search: true,
+        max_points: SEARCH_MAX_POINTS,
     };
 
-    /// The whole search, always, on the whole source, far slides and the feature search
-    /// included.
+    /// The whole search, always, on the whole source (up to [`SEARCH_MAX_POINTS`]), far
+    /// slides and the feature search included.
     pub const FULL: Self = Self {
         stride: 1,
         early_accept: false,
         far_slides: true,
         feature_search: true,
+        max_points: SEARCH_MAX_POINTS,
     };
 }
+
+/// The most points per cloud the plane refinement's search works on by default
+/// ([`SearchOptions::max_points`]). Its settings (distances, shares, grids) were chosen on
+/// protocol crops of about 1434 points, and its cost grows with the points: about 79 s per
+/// pair, network included, for two protocol pairs of 11469 points per cloud on one thread
+/// (session 20, before this cap), against about 1.4 s at 1434. A random subset of a larger
+/// cloud is a protocol-like sample at that size.
+pub const SEARCH_MAX_POINTS: usize = 2048;
+
+/// Seeds of the subsets of [`SEARCH_MAX_POINTS`]: fixed, so that a request always gets the
+/// same answer.
+const SEARCH_SUBSET_SEEDS: (u64, u64) = (0x5ea7c4, 0x7a26e7);
 
 /// Which part of the plane refinement gave its answer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -828,8 +866,32 @@ pub fn refine_with_plane_icp_searched_from(
     Ok(refine_onto(&src, &target, &given, range_deg, search)?.out_of(&frame))
 }
 
-/// [`refine_with_plane_icp_searched_from`] onto an indexed target (with normals).
+/// [`refine_with_plane_icp_searched_from`] onto an indexed target (with normals). Clouds
+/// over [`SearchOptions::max_points`] are searched on random subsets of that size, and the
+/// answer is then fitted once more ([`POLISH_KEEP`]) with every point.
 fn refine_onto(
+    src: &[[f32; 3]],
+    target: &rcp_geom::IcpTarget,
+    given: &[RigidTransform],
+    range_deg: f64,
+    search: SearchOptions,
+) -> Result<Refined, PoseError> {
+    let cap = search.max_points;
+    if cap == 0 || (src.len() <= cap && target.points.len() <= cap) {
+        return search_onto(src, target, given, range_deg, search);
+    }
+    let (src_seed, tgt_seed) = SEARCH_SUBSET_SEEDS;
+    let src_subset = rcp_geom::random_subset(src, cap, src_seed);
+    let tgt_subset = rcp_geom::random_subset(target.points, cap, tgt_seed);
+    let subset_target = rcp_geom::IcpTarget::new(&tgt_subset, true);
+    let found = search_onto(&src_subset, &subset_target, given, range_deg, search)?;
+    // the search's last fit had the subsets' precision; every point gives the clouds' own
+    let pose = Clouds::new(src, target, 1)?.polish(&found.pose);
+    Ok(Refined { pose, ..found })
+}
+
+/// [`refine_onto`] on clouds as they are.
+fn search_onto(
     src: &[[f32; 3]],
     target: &rcp_geom::IcpTarget,
     given: &[RigidTransform],
@@ -1607,6 +1669,71 @@ mod tests {
             refine_with_plane_icp_thinned_from(&pair.src, &pair.tgt, &[icp], range, 4).unwrap();
         assert_ne!(four, whole, "the thinned search fits other points");
         assert_lands_on(&truth, &four, 2.0);
+    }
+
+    /// A validation pair of the protocol with `points` sampled on the shape before the crops.
+    fn dense_pair(seed: u64, points: usize) -> rcp_io::PosePair {
+        let mut cfg = rcp_sim::SimConfig::default();
+        cfg.pose.points = points;
+        rcp_sim::generate_pose_detail(ShapeSplit::Validation, seed, &cfg).pair
+    }
+
+    #[test]
+    fn clouds_over_the_cap_are_searched_on_subsets_and_clouds_under_it_whole() {
+        let range = default_rotation_range_deg();
+        let refine = |pair: &rcp_io::PosePair, max_points: usize| {
+            let icp = rcp_geom::icp(&pair.src, &pair.tgt, &rcp_geom::IcpParams::default())
+                .unwrap()
+                .transform;
+            let search = SearchOptions {
+                max_points,
+                ..SearchOptions::FULL
+            };
+            refine_with_plane_icp_searched_from(&pair.src, &pair.tgt, &[icp], range, search)
+                .unwrap()
+                .pose
+        };
+        // 4096 points per shape: crops of about 2867, over the cap
+        let dense = dense_pair(3_000_001, 4096);
+        assert!(dense.src.len() > SEARCH_MAX_POINTS && dense.tgt.len() > SEARCH_MAX_POINTS);
+        let truth = crate::train::transform_of(&dense).unwrap();
+        let capped = refine(&dense, SEARCH_MAX_POINTS);
+        let every = refine(&dense, 0);
+        assert_ne!(capped, every, "the capped search fits other points");
+        assert_lands_on(&truth, &capped, 1.0);
+        assert_lands_on(&truth, &every, 1.0);
+        // the last fit used every point: fitting again from the answer on every point moves
+        // it by no more than noise
+        let (frame, src, tgt) = InputFrame::pair_in(&dense.src, &dense.tgt);
+        let target_in = rcp_geom::IcpTarget::new(&tgt, true);
+        let again = Clouds::new(&src, &target_in, 1)
+            .unwrap()
+            .polish(&frame.pose_in(&capped));
+        let moved = frame.pose_in(&capped).inverse().compose(&again);
+        assert!(
+            moved.angle_degrees() < 0.02 && moved.translation.norm() < 2e-4,
+            "another fit on every point moved the answer {:.4} deg, {:.6}",
+            moved.angle_degrees(),
+            moved.translation.norm()
+        );
+        // protocol crops (about 1434 points) are under the cap: searched whole, bit for bit
+        let pair = generate_pose_pair(ShapeSplit::Validation, 3_000_001);
+        assert!(pair.src.len() <= SEARCH_MAX_POINTS && pair.tgt.len() <= SEARCH_MAX_POINTS);
+        assert_eq!(refine(&pair, SEARCH_MAX_POINTS), refine(&pair, 0));
+    }
+
+    #[test]
+    fn the_search_cap_is_zero_or_enough_points_for_an_outline() {
+        let mut est = shipped();
+        assert_eq!(est.search_max_points(), SEARCH_MAX_POINTS);
+        for bad in [1, THINNED_SEARCH_MIN_POINTS - 1] {
+            let err = est.set_search_max_points(bad).unwrap_err().to_string();
+            assert!(err.contains("search max points"), "{err}");
+        }
+        for good in [0, THINNED_SEARCH_MIN_POINTS, 32768] {
+            est.set_search_max_points(good).unwrap();
+            assert_eq!(est.search_max_points(), good);
+        }
     }
 
     #[test]

@@ -116,6 +116,9 @@ pub struct EvalReport {
     pub refinement: Option<Refinement>,
     /// the plane refinement's search stride (`--search-stride`; 1 = the whole source)
     pub search_stride: usize,
+    /// the most points per cloud the plane refinement's search works on
+    /// (`--search-max-points`; 0 = every point)
+    pub search_max_points: usize,
     /// whether the plane refinement accepted two agreeing starts without its search
     /// (`--early-accept`)
     pub early_accept: bool,
@@ -268,14 +271,21 @@ pub fn evaluate_with(
         };
         let icp_refined = if plane {
             let t = Instant::now();
-            let r = crate::estimator::refine_with_plane_icp_thinned_from(
+            // the whole search (no early answer), with the served search's stride and cap
+            let search = crate::estimator::SearchOptions {
+                stride: est.search_stride(),
+                max_points: est.search_max_points(),
+                ..crate::estimator::SearchOptions::FULL
+            };
+            let r = crate::estimator::refine_with_plane_icp_searched_from(
                 &pair.src,
                 &pair.tgt,
                 &[served_icp],
                 est.rotation_range_deg(),
-                est.search_stride(),
+                search,
             )
-            .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?;
+            .map_err(|e| PoseError::Input(format!("pair {name}: {e}")))?
+            .pose;
             Some((
                 pair_errors(&r, &truth),
                 icp_ms + t.elapsed().as_secs_f64() * 1e3,
@@ -328,6 +338,7 @@ pub fn evaluate_with(
             .then(|| results.iter().filter_map(|r| r.refined_ms).sum::<f64>() / n),
         refinement: opts.refine,
         search_stride: est.search_stride(),
+        search_max_points: est.search_max_points(),
         early_accept: est.search_options().early_accept,
         far_slides: est.search_options().far_slides,
         feature_search: est.search_options().feature_search,
@@ -409,6 +420,9 @@ pub fn format_table(r: &EvalReport) -> String {
                 let mut how = Vec::new();
                 if r.search_stride > 1 {
                     how.push(format!("--pose-search-stride {}", r.search_stride));
+                }
+                if r.search_max_points != crate::estimator::SEARCH_MAX_POINTS {
+                    how.push(format!("--pose-search-max-points {}", r.search_max_points));
                 }
                 if !r.early_accept {
                     how.push("--pose-early-accept false".to_string());
@@ -507,6 +521,11 @@ pub struct EvalPoseArgs {
     /// `rcpd --pose-search-stride` (default 1: the whole source; at most 4)
     #[arg(long, value_name = "N")]
     pub search_stride: Option<usize>,
+    /// `--refine-plane` searches random subsets of at most N points of larger clouds and
+    /// fits the answer on every point, as `rcpd --pose-search-max-points` (default 2048; 0 =
+    /// search every point)
+    #[arg(long, value_name = "N")]
+    pub search_max_points: Option<usize>,
     /// `--refine-plane` answers without its search when the network's start and ICP's agree,
     /// as `rcpd --pose-early-accept` (default true)
     #[arg(long, value_name = "BOOL")]
@@ -603,6 +622,9 @@ pub fn run_cli(args: &EvalPoseArgs) -> anyhow::Result<EvalReport> {
     }
     if let Some(n) = args.search_stride {
         est.set_search_stride(n)?;
+    }
+    if let Some(n) = args.search_max_points {
+        est.set_search_max_points(n)?;
     }
     if let Some(on) = args.early_accept {
         est.set_early_accept(on);

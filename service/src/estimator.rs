@@ -192,6 +192,10 @@ pub struct EstimatorOptions {
     /// weights' metadata says, 4 for the shipped ones;
     /// `rcp_pose::RcpPoseEstimator::set_internal_divisor`).
     pub pose_internal_divisor: Option<usize>,
+    /// The plane refinement searches larger clouds on random subsets of this many points and
+    /// fits its answer on every point (0: every point;
+    /// `rcp_pose::estimator::SearchOptions::max_points`).
+    pub pose_search_max_points: usize,
     pub icp: crate::icp::IcpSettings,
 }
 
@@ -215,6 +219,7 @@ impl Default for EstimatorOptions {
             pose_feature_start_count: 1,
             pose_second_start: None,
             pose_internal_divisor: None,
+            pose_search_max_points: rcp_pose::estimator::SearchOptions::SERVED.max_points,
             icp: crate::icp::IcpSettings::default(),
         }
     }

@@ -145,6 +145,14 @@ struct Args {
     /// refinement sets the precision
     #[arg(long, value_name = "N")]
     pose_internal_divisor: Option<usize>,
+    /// `--pose-refine plane` searches clouds of more than N points on a random subset of N
+    /// points each (drawn from a fixed seed: the same answer every run), then fits its answer
+    /// once more on every point. The search's settings were chosen on protocol crops of about
+    /// 1434 points, and its time grows with the points: uncapped, about 79 s per pair of 11469
+    /// points per cloud on one thread. Default 2048; 0 searches every point; otherwise at
+    /// least 256.
+    #[arg(long, value_name = "N", default_value_t = rcp_pose::estimator::SEARCH_MAX_POINTS)]
+    pose_search_max_points: usize,
     /// Largest cloud (points, each of source and target) a request may carry. Sets the size of
     /// the preallocated reply memory: max_clients * 2 * max_in_flight * 3 * N * 12 bytes.
     #[arg(long, default_value_t = rcp_proto::DEFAULT_MAX_POINTS)]
@@ -271,7 +279,7 @@ fn main() -> ExitCode {
     // What follows the networks, for an operator reading the log (the wire has no field).
     let refinements = match config.estimator {
         EstimatorKind::Rcp => format!(
-            " flow_refine={}{} pose_refine={}{} feature_start={}{}{}",
+            " flow_refine={}{} pose_refine={}{} feature_start={}{}{}{}",
             args.flow_refine
                 .to_possible_value()
                 .expect("a value")
@@ -314,7 +322,12 @@ fn main() -> ExitCode {
             },
             args.pose_internal_divisor
                 .map(|d| format!(" pose_internal_divisor={d}"))
-                .unwrap_or_default()
+                .unwrap_or_default(),
+            if args.pose_search_max_points != rcp_pose::estimator::SEARCH_MAX_POINTS {
+                format!(" pose_search_max_points={}", args.pose_search_max_points)
+            } else {
+                String::new()
+            }
         ),
         EstimatorKind::Icp => String::new(),
     };
@@ -362,6 +375,7 @@ fn estimator_options(args: &Args) -> EstimatorOptions {
         pose_feature_start_count: args.pose_feature_start_count,
         pose_second_start: args.pose_second_start,
         pose_internal_divisor: args.pose_internal_divisor,
+        pose_search_max_points: args.pose_search_max_points,
         icp: IcpSettings {
             max_iterations: args.icp_max_iterations,
             max_correspondence_distance: args
@@ -405,5 +419,7 @@ mod tests {
         let half = Args::parse_from(["rcpd", "--pose-internal-divisor", "2"]);
         assert_eq!(estimator_options(&half).pose_internal_divisor, Some(2));
         assert!(Args::try_parse_from(["rcpd", "--pose-internal-divisor", "half"]).is_err());
+        let every = Args::parse_from(["rcpd", "--pose-search-max-points", "0"]);
+        assert_eq!(estimator_options(&every).pose_search_max_points, 0);
     }
 }

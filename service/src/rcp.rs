@@ -100,6 +100,11 @@ impl RcpEstimator {
                 origin: "--pose-search-stride".to_string(),
                 source,
             })?;
+        pose.set_search_max_points(options.pose_search_max_points)
+            .map_err(|source| RcpLoadError::Pose {
+                origin: "--pose-search-max-points".to_string(),
+                source,
+            })?;
         pose.set_early_accept(options.pose_early_accept);
         pose.set_far_slides(options.pose_far_slides);
         pose.set_feature_search(options.pose_feature_search);

@@ -455,6 +455,56 @@ fn rcpd_runs_the_pose_network_at_the_internal_level_it_is_told() {
     );
 }
 
+/// Clouds over `--pose-search-max-points` (default 2048) are searched on random subsets of
+/// that many points and fitted once more on every point; 0 searches every point (shown in the
+/// ready line, which shows no cap at the default). Validation pair 3000001 sampled with 4096
+/// points per shape (crops of about 2867 points) lands within 1 degree and 0.01 both ways,
+/// with different poses; 100 points stops the daemon with a message naming the flag.
+#[test]
+fn rcpd_searches_large_clouds_on_subsets_unless_told_to_search_every_point() {
+    let mut cfg = rcp_sim::SimConfig::default();
+    cfg.pose.points = 4096;
+    let pair = rcp_sim::generate_pose_detail(rcp_sim::ShapeSplit::Validation, 3_000_001, &cfg).pair;
+    assert!(pair.src.len() > 2048 && pair.tgt.len() > 2048);
+    let m = pair.transform.expect("simulated pairs know their motion");
+    let truth = RigidTransform::from_matrix(&Matrix4::from_fn(|i, j| m[i][j])).unwrap();
+    let served = |extra: &[&str]| {
+        let service = unique_service(&format!("pose-cap-{}", extra.len()));
+        let mut args = vec!["--workers", "1"];
+        args.extend(extra);
+        let daemon = Daemon::start(&service, &args);
+        let mut client = Client::connect(&service, Duration::from_secs(120)).unwrap();
+        let pose = client.pose(&pair.src, &pair.tgt, 7).unwrap();
+        (daemon.log_text(), pose)
+    };
+    let (capped_log, capped) = served(&[]);
+    let (every_log, every) = served(&["--pose-search-max-points", "0"]);
+    assert!(
+        !capped_log.contains("pose_search_max_points"),
+        "{capped_log}"
+    );
+    assert!(
+        every_log.contains("pose_search_max_points=0"),
+        "{every_log}"
+    );
+    for (name, pose) in [("capped", &capped), ("every point", &every)] {
+        let (rot, off) = pose_error(&pose.transform, &truth);
+        assert!(
+            pose.refined && rot < 1.0 && off < 0.01,
+            "{name}: {rot} deg, {off} off"
+        );
+    }
+    assert_ne!(
+        capped.transform, every.transform,
+        "the cap reaches the refinement"
+    );
+    let (status, stderr) = rcpd_refusing("--pose-search-max-points", "100");
+    assert!(
+        !status.success() && stderr.contains("--pose-search-max-points"),
+        "{stderr}"
+    );
+}
+
 /// Starts rcpd (one worker, and `also`) with `--FLAG VALUE` when `value` is given, checks
 /// that its ready line shows `key=VALUE` (`key=DEFAULT` without it), and sends validation pair
 /// `seed` as a pose request: the pose served and its error against the true motion (degrees,
