@@ -483,8 +483,12 @@ impl SearchOptions {
 /// ([`SearchOptions::max_points`]). Its settings (distances, shares, grids) were chosen on
 /// protocol crops of about 1434 points, and its cost grows with the points: about 79 s per
 /// pair, network included, for two protocol pairs of 11469 points per cloud on one thread
-/// (session 20, before this cap), against about 1.4 s at 1434. A random subset of a larger
-/// cloud is a protocol-like sample at that size.
+/// (session 20, before this cap), against about 1.4 s at 1434; capped, 2.97 s for the
+/// refinement of such a pair (criterion `plane-dense-capped`). A random subset of a larger
+/// cloud is a protocol-like sample at that size. On 20 selection pairs of 2867 points per
+/// cloud the cap gave 1.97 deg / 0.0036, 19 under 2 deg and 0.02, against 0.31 / 0.0024, 20
+/// on every point; of 11469 points, 0.28 / 0.0819, 18 (a cap of 4096: 3.59 / 0.0479, 18).
+/// The top-level README, "Registration as served", step 11.
 pub const SEARCH_MAX_POINTS: usize = 2048;
 
 /// Seeds of the subsets of [`SEARCH_MAX_POINTS`]: fixed, so that a request always gets the

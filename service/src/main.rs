@@ -148,9 +148,10 @@ struct Args {
     /// `--pose-refine plane` searches clouds of more than N points on a random subset of N
     /// points each (drawn from a fixed seed: the same answer every run), then fits its answer
     /// once more on every point. The search's settings were chosen on protocol crops of about
-    /// 1434 points, and its time grows with the points: uncapped, about 79 s per pair of 11469
-    /// points per cloud on one thread. Default 2048; 0 searches every point; otherwise at
-    /// least 256.
+    /// 1434 points, and its time grows with the points: on pairs of 11469 points per cloud
+    /// (one thread) the search takes 2.97 s capped, and searching every point took 21-79 s per
+    /// pair (README, "Registration as served", step 11). Default 2048; 0 searches every point;
+    /// otherwise at least 256.
     #[arg(long, value_name = "N", default_value_t = rcp_pose::estimator::SEARCH_MAX_POINTS)]
     pose_search_max_points: usize,
     /// Largest cloud (points, each of source and target) a request may carry. Sets the size of
