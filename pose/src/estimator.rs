@@ -146,12 +146,7 @@ impl RcpPoseEstimator {
     /// [`SEARCH_MAX_POINTS`] by default); 0 searches every point. Refused from 1 to below
     /// [`THINNED_SEARCH_MIN_POINTS`], too few for a fit to keep a shape's outline.
     pub fn set_search_max_points(&mut self, max_points: usize) -> Result<(), PoseError> {
-        if (1..THINNED_SEARCH_MIN_POINTS).contains(&max_points) {
-            return Err(PoseError::Input(format!(
-                "search max points {max_points}: give 0 (every point) or at least \
-                 {THINNED_SEARCH_MIN_POINTS}"
-            )));
-        }
+        check_search_max_points(max_points)?;
         self.search.max_points = max_points;
         Ok(())
     }
@@ -391,6 +386,18 @@ fn check_search_stride(stride: usize) -> Result<(), PoseError> {
     }
 }
 
+/// [`SearchOptions::max_points`]: 0 (every point) or at least [`THINNED_SEARCH_MIN_POINTS`].
+fn check_search_max_points(max_points: usize) -> Result<(), PoseError> {
+    if (1..THINNED_SEARCH_MIN_POINTS).contains(&max_points) {
+        Err(PoseError::Input(format!(
+            "search max points {max_points}: give 0 (every point) or at least \
+             {THINNED_SEARCH_MIN_POINTS}"
+        )))
+    } else {
+        Ok(())
+    }
+}
+
 /// Alternations on the whole source after each thinned search ICP
 /// ([`refine_with_plane_icp_thinned_from`]): they bring each answer to where a whole fit
 /// settles before the costs rank it (stride 3: 1.06 deg / 0.0108 with, 1.10 / 0.0110 without).
@@ -398,7 +405,8 @@ pub const THINNED_SEARCH_FULL_ITERATIONS: usize = 5;
 
 /// The fewest points a thinned source keeps: the stride is lowered for smaller clouds (a
 /// depth camera's views of a far object, 116-1020 points), so that a fit still has the
-/// shape's outline; a protocol crop of 1434 points thinned by 4 keeps 359.
+/// shape's outline; a protocol crop of 1434 points thinned by 4 keeps 359. Also the smallest
+/// [`SearchOptions::max_points`] other than 0.
 pub const THINNED_SEARCH_MIN_POINTS: usize = 256;
 
 /// How far apart (degrees) the answers of the first two starts may turn for the refinement to
@@ -434,7 +442,8 @@ pub struct SearchOptions {
     /// The search ICPs fit every `stride`-th source point first ([`MAX_SEARCH_STRIDE`]); 1
     /// fits the whole source.
     pub stride: usize,
-    /// When the first two starts, each fitted on the whole source as the stride-1 search fits a
+    /// When the first two starts, each fitted on the whole source (the subset of a cloud over
+    /// [`SearchOptions::max_points`]) as the stride-1 search fits a
     /// start ([`Clouds::fit_whole`], whatever `stride`) and once more over the nearest
     /// [`POLISH_KEEP`] share, agree ([`AGREEMENT_DEG`],
     /// [`AGREEMENT_DISTANCE`], in the pair's [`InputFrame`]), lie within the rotation range
@@ -459,7 +468,9 @@ pub struct SearchOptions {
 }
 
 impl SearchOptions {
-    /// What rcpd serves by default: the whole source, two agreeing starts accepted.
+    /// What rcpd serves by default: every point of clouds up to [`SEARCH_MAX_POINTS`] (larger
+    /// ones on random subsets of that size, the last fit on every point), two agreeing starts
+    /// accepted.
     pub const SERVED: Self = Self {
         stride: 1,
         early_accept: true,
@@ -468,8 +479,9 @@ impl SearchOptions {
         max_points: SEARCH_MAX_POINTS,
     };
 
-    /// The whole search, always, on the whole source (up to [`SEARCH_MAX_POINTS`]), far
-    /// slides and the feature search included.
+    /// The whole search, always, at stride 1 (clouds over [`SEARCH_MAX_POINTS`] searched on
+    /// random subsets of that size, the last fit on every point), far slides and the feature
+    /// search included.
     pub const FULL: Self = Self {
         stride: 1,
         early_accept: false,
@@ -481,18 +493,18 @@ impl SearchOptions {
 
 /// The most points per cloud the plane refinement's search works on by default
 /// ([`SearchOptions::max_points`]). Its settings (distances, shares, grids) were chosen on
-/// protocol crops of about 1434 points, and its cost grows with the points: about 79 s per
-/// pair, network included, for two protocol pairs of 11469 points per cloud on one thread
-/// (session 20, before this cap), against about 1.4 s at 1434; capped, 2.97 s for the
-/// refinement of such a pair (criterion `plane-dense-capped`). A random subset of a larger
-/// cloud is a protocol-like sample at that size. On 20 selection pairs of 2867 points per
-/// cloud the cap gave 1.97 deg / 0.0036, 19 under 2 deg and 0.02, against 0.31 / 0.0024, 20
-/// on every point; of 11469 points, 0.28 / 0.0819, 18 (a cap of 4096: 3.59 / 0.0479, 18).
-/// The top-level README, "Registration as served", step 11.
+/// protocol crops of about 1434 points, and its time grows with the points. On one thread,
+/// network included, 20 selection pairs take 1.6 s per pair at 1434 points, and pairs of
+/// 11469 points per cloud 21-79 s searched on every point against 5.0 s capped (session 20;
+/// criterion `plane-dense-capped`: 2.97 s for the refinement of one such pair). A random
+/// subset of a larger cloud is a protocol-like sample at that size. On 20 selection pairs
+/// of 2867 points per cloud the cap gave 1.97 deg / 0.0036, 19 under 2 deg and 0.02, against
+/// 0.31 / 0.0024, 20 on every point; of 11469 points, 0.28 / 0.0819, 18 (a cap of 4096:
+/// 3.59 / 0.0479, 18). The top-level README, "Registration as served", step 11.
 pub const SEARCH_MAX_POINTS: usize = 2048;
 
-/// Seeds of the subsets of [`SEARCH_MAX_POINTS`]: fixed, so that a request always gets the
-/// same answer.
+/// Seeds of the subsets of [`SearchOptions::max_points`] (source, target): fixed, so that a
+/// request always gets the same answer.
 const SEARCH_SUBSET_SEEDS: (u64, u64) = (0x5ea7c4, 0x7a26e7);
 
 /// Which part of the plane refinement gave its answer.
@@ -804,7 +816,9 @@ fn lowest_cost_in_range(candidates: &[(RigidTransform, f32)], range_deg: f64) ->
 /// does not, the first answer's shifts of [`FAR_SLIDE_GRID`] (twice as far) are refined and
 /// ranked alike, and their answer replaces the first when it keeps the cut at no higher
 /// trimmed cost. When that does not hold either, the poses matched FPFH features agree with
-/// ([`FEATURE_RANSAC`]) are refined alike, under the same rule.
+/// ([`FEATURE_RANSAC`]) are refined alike, under the same rule. Clouds of more than
+/// [`SEARCH_MAX_POINTS`] are searched on random subsets of that size, and the answer is then
+/// fitted once more on every point ([`SearchOptions::max_points`]).
 pub fn refine_with_plane_icp(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -853,9 +867,10 @@ pub fn refine_with_plane_icp_thinned_from(
 
 /// [`refine_with_plane_icp_from`] as `search` says ([`SearchOptions`]: the stride of the
 /// search ICPs, whether two agreeing starts are accepted without the search, whether
-/// twice-doubted answers are slid farther and features matched after that), with the
-/// part of the refinement that answered. A stride outside 1..=[`MAX_SEARCH_STRIDE`] is
-/// refused.
+/// twice-doubted answers are slid farther and features matched after that, and the most
+/// points per cloud it searches), with the part of the refinement that answered. A stride
+/// outside 1..=[`MAX_SEARCH_STRIDE`] is refused, and so is a cap from 1 to below
+/// [`THINNED_SEARCH_MIN_POINTS`].
 pub fn refine_with_plane_icp_searched_from(
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
@@ -864,6 +879,7 @@ pub fn refine_with_plane_icp_searched_from(
     search: SearchOptions,
 ) -> Result<Refined, PoseError> {
     check_search_stride(search.stride)?;
+    check_search_max_points(search.max_points)?;
     let (frame, src, tgt) = InputFrame::pair_in(src, tgt);
     let given: Vec<RigidTransform> = given.iter().map(|g| frame.pose_in(g)).collect();
     let target = rcp_geom::IcpTarget::new(&tgt, true);
@@ -880,17 +896,39 @@ fn refine_onto(
     range_deg: f64,
     search: SearchOptions,
 ) -> Result<Refined, PoseError> {
-    let cap = search.max_points;
-    if cap == 0 || (src.len() <= cap && target.points.len() <= cap) {
+    check_search_max_points(search.max_points)?;
+    let over = |n: usize| search.max_points != 0 && n > search.max_points;
+    if !over(src.len()) && !over(target.points.len()) {
         return search_onto(src, target, given, range_deg, search);
     }
+    // sizes are checked on the clouds as given, before any subset
+    let whole = Clouds::new(src, target, 1)?;
     let (src_seed, tgt_seed) = SEARCH_SUBSET_SEEDS;
-    let src_subset = rcp_geom::random_subset(src, cap, src_seed);
-    let tgt_subset = rcp_geom::random_subset(target.points, cap, tgt_seed);
-    let subset_target = rcp_geom::IcpTarget::new(&tgt_subset, true);
-    let found = search_onto(&src_subset, &subset_target, given, range_deg, search)?;
-    // the search's last fit had the subsets' precision; every point gives the clouds' own
-    let pose = Clouds::new(src, target, 1)?.polish(&found.pose);
+    let src_subset = if over(src.len()) {
+        std::borrow::Cow::Owned(rcp_geom::random_subset(src, search.max_points, src_seed))
+    } else {
+        std::borrow::Cow::Borrowed(src)
+    };
+    let tgt_subset = over(target.points.len())
+        .then(|| rcp_geom::random_subset(target.points, search.max_points, tgt_seed));
+    let subset_target = tgt_subset
+        .as_deref()
+        .map(|points| rcp_geom::IcpTarget::new(points, true));
+    let found = search_onto(
+        &src_subset,
+        subset_target.as_ref().unwrap_or(target),
+        given,
+        range_deg,
+        search,
+    )?;
+    // the search's last fit had the subsets' precision; every point gives the clouds' own,
+    // unless it would carry an answer within the rotation range out of it (as `settle`)
+    let polished = whole.polish(&found.pose);
+    let pose = if within_range(&found.pose, range_deg) && !within_range(&polished, range_deg) {
+        found.pose
+    } else {
+        polished
+    };
     Ok(Refined { pose, ..found })
 }
 
@@ -1412,7 +1450,7 @@ impl RcpPoseEstimator {
     /// [`RcpPoseEstimator::pose`] refined by [`refine_with_plane_icp_searched_from`] its pose
     /// and the pose of point-to-point ICP from identity (when ICP finds one), as
     /// [`RcpPoseEstimator::search_options`] say (stride, early answer, far slides, feature
-    /// search). Measured on two selection splits of 30 pairs (seeds 3000000 and 5000000, 7
+    /// search, the most points searched). Measured on two selection splits of 30 pairs (seeds 3000000 and 5000000, 7
     /// iterations), mean Error(R) with the single-axis restarts only (session 7): from the
     /// network's pose alone 2.07 and
     /// 2.81 deg, from ICP's alone 7.08 and 8.50, from both 1.64 and 1.66 (Error(t) 0.043 and
@@ -1720,6 +1758,17 @@ mod tests {
             moved.angle_degrees(),
             moved.translation.norm()
         );
+        // only the source over the cap: its subset is searched against the whole target
+        let mut uneven = dense.clone();
+        uneven.tgt = uneven.tgt.iter().step_by(2).copied().collect();
+        assert!(uneven.tgt.len() <= SEARCH_MAX_POINTS);
+        let uneven_capped = refine(&uneven, SEARCH_MAX_POINTS);
+        assert_ne!(
+            uneven_capped,
+            refine(&uneven, 0),
+            "the source alone is capped"
+        );
+        assert_lands_on(&truth, &uneven_capped, 1.0);
         // protocol crops (about 1434 points) are under the cap: searched whole, bit for bit
         let pair = generate_pose_pair(ShapeSplit::Validation, 3_000_001);
         assert!(pair.src.len() <= SEARCH_MAX_POINTS && pair.tgt.len() <= SEARCH_MAX_POINTS);
@@ -1728,11 +1777,17 @@ mod tests {
 
     #[test]
     fn the_search_cap_is_zero_or_enough_points_for_an_outline() {
-        let mut est = shipped();
+        let mut est = RcpPoseEstimator::with_seed(0, &PoseConfig::default()).unwrap();
         assert_eq!(est.search_max_points(), SEARCH_MAX_POINTS);
         for bad in [1, THINNED_SEARCH_MIN_POINTS - 1] {
             let err = est.set_search_max_points(bad).unwrap_err().to_string();
             assert!(err.contains("search max points"), "{err}");
+            let search = SearchOptions {
+                max_points: bad,
+                ..SearchOptions::FULL
+            };
+            let free = refine_with_plane_icp_searched_from(&[], &[], &[], 55.0, search);
+            assert!(free.unwrap_err().to_string().contains("search max points"));
         }
         for good in [0, THINNED_SEARCH_MIN_POINTS, 32768] {
             est.set_search_max_points(good).unwrap();

@@ -698,6 +698,30 @@ mod tests {
     use super::*;
     use crate::net::PoseConfig;
 
+    /// `--search-max-points N` reaches the arguments (`rcpd --pose-search-max-points`'s twin);
+    /// without it the estimator's default cap stands.
+    #[test]
+    fn the_search_cap_is_an_evaluation_flag() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            eval: EvalPoseArgs,
+        }
+        let parse = |extra: &[&str]| {
+            let mut argv = vec!["rcp-eval-pose", "--sim", "val"];
+            argv.extend(extra);
+            <Cli as clap::Parser>::try_parse_from(argv).unwrap().eval
+        };
+        assert_eq!(parse(&[]).search_max_points, None);
+        assert_eq!(
+            parse(&["--search-max-points", "0"]).search_max_points,
+            Some(0)
+        );
+        assert!(
+            <Cli as clap::Parser>::try_parse_from(["x", "--search-max-points", "all"]).is_err()
+        );
+    }
+
     /// `--feature-start true` with `--oracle-confidence` is refused before anything loads
     /// (the weights named do not exist); either alone gets past that check.
     #[test]

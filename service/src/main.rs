@@ -149,9 +149,9 @@ struct Args {
     /// points each (drawn from a fixed seed: the same answer every run), then fits its answer
     /// once more on every point. The search's settings were chosen on protocol crops of about
     /// 1434 points, and its time grows with the points: on pairs of 11469 points per cloud
-    /// (one thread) the search takes 2.97 s capped, and searching every point took 21-79 s per
-    /// pair (README, "Registration as served", step 11). Default 2048; 0 searches every point;
-    /// otherwise at least 256.
+    /// (one thread, network included) 5.0 s capped against 21-79 s on every point, for 2 of
+    /// 40 denser selection pairs lost (README, "Registration as served", step 11). Default
+    /// 2048; 0 searches every point; otherwise at least 256.
     #[arg(long, value_name = "N", default_value_t = rcp_pose::estimator::SEARCH_MAX_POINTS)]
     pose_search_max_points: usize,
     /// Largest cloud (points, each of source and target) a request may carry. Sets the size of
@@ -280,7 +280,7 @@ fn main() -> ExitCode {
     // What follows the networks, for an operator reading the log (the wire has no field).
     let refinements = match config.estimator {
         EstimatorKind::Rcp => format!(
-            " flow_refine={}{} pose_refine={}{} feature_start={}{}{}{}",
+            " flow_refine={}{} pose_refine={}{} feature_start={}{}{}",
             args.flow_refine
                 .to_possible_value()
                 .expect("a value")
@@ -299,10 +299,11 @@ fn main() -> ExitCode {
                 .get_name(),
             if args.pose_refine == PoseRefine::Plane {
                 format!(
-                    " rotation_range={} search_stride={} early_accept={} far_slides={} \
-                     feature_search={}",
+                    " rotation_range={} search_stride={} search_max_points={} early_accept={} \
+                     far_slides={} feature_search={}",
                     args.pose_rotation_range,
                     args.pose_search_stride,
+                    args.pose_search_max_points,
                     args.pose_early_accept,
                     args.pose_far_slides,
                     args.pose_feature_search
@@ -323,12 +324,7 @@ fn main() -> ExitCode {
             },
             args.pose_internal_divisor
                 .map(|d| format!(" pose_internal_divisor={d}"))
-                .unwrap_or_default(),
-            if args.pose_search_max_points != rcp_pose::estimator::SEARCH_MAX_POINTS {
-                format!(" pose_search_max_points={}", args.pose_search_max_points)
-            } else {
-                String::new()
-            }
+                .unwrap_or_default()
         ),
         EstimatorKind::Icp => String::new(),
     };

@@ -456,8 +456,8 @@ fn rcpd_runs_the_pose_network_at_the_internal_level_it_is_told() {
 }
 
 /// Clouds over `--pose-search-max-points` (default 2048) are searched on random subsets of
-/// that many points and fitted once more on every point; 0 searches every point (shown in the
-/// ready line, which shows no cap at the default). Validation pair 3000001 sampled with 4096
+/// that many points and fitted once more on every point; 0 searches every point (the ready
+/// line shows `search_max_points=` either way). Validation pair 3000001 sampled with 4096
 /// points per shape (crops of about 2867 points) lands within 1 degree and 0.01 both ways,
 /// with different poses; 100 points stops the daemon with a message naming the flag.
 #[test]
@@ -480,13 +480,10 @@ fn rcpd_searches_large_clouds_on_subsets_unless_told_to_search_every_point() {
     let (capped_log, capped) = served(&[]);
     let (every_log, every) = served(&["--pose-search-max-points", "0"]);
     assert!(
-        !capped_log.contains("pose_search_max_points"),
+        capped_log.contains(" search_max_points=2048 "),
         "{capped_log}"
     );
-    assert!(
-        every_log.contains("pose_search_max_points=0"),
-        "{every_log}"
-    );
+    assert!(every_log.contains(" search_max_points=0 "), "{every_log}");
     for (name, pose) in [("capped", &capped), ("every point", &every)] {
         let (rot, off) = pose_error(&pose.transform, &truth);
         assert!(
