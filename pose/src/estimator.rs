@@ -896,40 +896,34 @@ fn refine_onto(
     range_deg: f64,
     search: SearchOptions,
 ) -> Result<Refined, PoseError> {
-    check_search_max_points(search.max_points)?;
     let over = |n: usize| search.max_points != 0 && n > search.max_points;
     if !over(src.len()) && !over(target.points.len()) {
         return search_onto(src, target, given, range_deg, search);
     }
     // sizes are checked on the clouds as given, before any subset
-    let whole = Clouds::new(src, target, 1)?;
+    check_cloud_sizes(src, target.points)?;
     let (src_seed, tgt_seed) = SEARCH_SUBSET_SEEDS;
-    let src_subset = if over(src.len()) {
-        std::borrow::Cow::Owned(rcp_geom::random_subset(src, search.max_points, src_seed))
-    } else {
-        std::borrow::Cow::Borrowed(src)
+    let subset = |points: &[[f32; 3]], seed| {
+        over(points.len()).then(|| rcp_geom::random_subset(points, search.max_points, seed))
     };
-    let tgt_subset = over(target.points.len())
-        .then(|| rcp_geom::random_subset(target.points, search.max_points, tgt_seed));
+    let src_subset = subset(src, src_seed);
+    let tgt_subset = subset(target.points, tgt_seed);
     let subset_target = tgt_subset
         .as_deref()
         .map(|points| rcp_geom::IcpTarget::new(points, true));
     let found = search_onto(
-        &src_subset,
+        src_subset.as_deref().unwrap_or(src),
         subset_target.as_ref().unwrap_or(target),
         given,
         range_deg,
         search,
     )?;
-    // the search's last fit had the subsets' precision; every point gives the clouds' own,
-    // unless it would carry an answer within the rotation range out of it (as `settle`)
-    let polished = whole.polish(&found.pose);
-    let pose = if within_range(&found.pose, range_deg) && !within_range(&polished, range_deg) {
-        found.pose
-    } else {
-        polished
-    };
-    Ok(Refined { pose, ..found })
+    // the search's last fit had the subsets' precision; every point gives the clouds' own
+    let polished = polish_on(src, target, &found.pose);
+    Ok(Refined {
+        pose: unless_out_of_range(&found.pose, polished, range_deg),
+        ..found
+    })
 }
 
 /// [`refine_onto`] on clouds as they are.
@@ -1058,6 +1052,24 @@ fn centroids_start(clouds: &Clouds) -> RigidTransform {
     )
 }
 
+/// The clouds a plane refinement can fit: at least 3 points each.
+fn check_cloud_sizes(src: &[[f32; 3]], tgt: &[[f32; 3]]) -> Result<(), PoseError> {
+    if src.len() < 3 || tgt.len() < 3 {
+        return Err(PoseError::Input(format!(
+            "plane ICP refinement needs 3 points per cloud, got {} and {}",
+            src.len(),
+            tgt.len()
+        )));
+    }
+    Ok(())
+}
+
+/// The last fit of an answer ([`Clouds::polish`]): [`PLANE_ICP_ITERATIONS`] alternations of
+/// every point of `src` over the nearest [`POLISH_KEEP`] share.
+fn polish_on(src: &[[f32; 3]], target: &rcp_geom::IcpTarget, t: &RigidTransform) -> RigidTransform {
+    rcp_geom::trimmed_icp(src, target, *t, PLANE_ICP_ITERATIONS, POLISH_KEEP)
+}
+
 /// Both clouds of a refinement, indexed, and the source the search's ICPs fit first.
 struct Clouds<'a> {
     src: &'a [[f32; 3]],
@@ -1073,13 +1085,7 @@ impl<'a> Clouds<'a> {
         target: &'a rcp_geom::IcpTarget<'a>,
         stride: usize,
     ) -> Result<Self, PoseError> {
-        if src.len() < 3 || target.points.len() < 3 {
-            return Err(PoseError::Input(format!(
-                "plane ICP refinement needs 3 points per cloud, got {} and {}",
-                src.len(),
-                target.points.len()
-            )));
-        }
+        check_cloud_sizes(src, target.points)?;
         let stride = Self::thinning_stride(src.len(), stride);
         Ok(Self {
             src,
@@ -1122,7 +1128,7 @@ impl<'a> Clouds<'a> {
     /// The last fit of an answer: [`PLANE_ICP_ITERATIONS`] alternations over the nearest
     /// [`POLISH_KEEP`] share of the whole source.
     fn polish(&self, t: &RigidTransform) -> RigidTransform {
-        self.fit_whole(t, POLISH_KEEP)
+        polish_on(self.src, self.target, t)
     }
 
     /// A search ICP from `start` ([`Clouds::search_icp`]) and its trimmed cost.
@@ -1438,9 +1444,18 @@ fn settle(
         .iter()
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .expect("the best is near itself");
-    let polished = clouds.polish(&best.0);
-    if within_range(&best.0, range_deg) && !within_range(&polished, range_deg) {
-        best.0
+    unless_out_of_range(&best.0, clouds.polish(&best.0), range_deg)
+}
+
+/// `polished`, the last fit of `answer`, unless it carries an answer within the rotation
+/// range out of it: then `answer` itself.
+fn unless_out_of_range(
+    answer: &RigidTransform,
+    polished: RigidTransform,
+    range_deg: f64,
+) -> RigidTransform {
+    if within_range(answer, range_deg) && !within_range(&polished, range_deg) {
+        *answer
     } else {
         polished
     }
